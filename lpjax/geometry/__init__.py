@@ -3,6 +3,7 @@
 from . import bent as bent
 from . import paper as paper
 from .lp import lp_norm as lp_norm
+from .lp import lp_norm_and_grad as lp_norm_and_grad
 from .lp import lp_norm_grad as lp_norm_grad
 from .lp import lp_norm_hess as lp_norm_hess
 from .projections import P_bent as P_bent

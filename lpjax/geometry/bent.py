@@ -23,8 +23,10 @@ Note:
     arctan is off by pi on the half of the body with x < 0 (for either sign of
     kappa); atan2 is the branch-free form and equals kappa * u_x on the body.
 
-Every function here is a kernel for one point (shape (3,)) and one scalar kappa;
-the shape classes vectorise them.
+Every function takes points with leading batch dimensions (``u`` or ``v`` of
+shape (..., 3), (3,) for one point) and a curvature that is a scalar or broadcasts
+against the batch (...). All operations are elementwise on the coordinate arrays
+(no per-point 3 x 3 algebra), which is what makes the batched kernels fast.
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ _EPS = float(jnp.finfo(jnp.float64).eps)
 # Below this |t| the Taylor series of atan(t)/t and sin(t)/t are used: the first
 # omitted terms are t^10/11 and t^10/10!, far below eps at |t| = 1e-2.
 _SERIES = 1e-2
+# Below this |kappa| the bend angle uses the series form s atan(t) / t (see unbend).
+_KAPPA_SERIES = 0.05
 
 
 def atan_over(t: Array) -> Array:
@@ -60,117 +64,192 @@ def sin_over(t: Array) -> Array:
     return jnp.where(small, series, jnp.sin(ts) / ts)
 
 
+def _rows(*rows: list[Array]) -> Array:
+    """Stack rows of equally shaped arrays into (..., len(rows), len(row)) matrices."""
+    return jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
+
+
 def bend(u: Array, kappa: Array) -> Array:
     """B(u): unbent body coordinates -> bent robot-frame point. Smooth in kappa."""
-    ux, uy, uz = u[0], u[1], u[2]
+    u = jnp.asarray(u, jnp.float64)
+    ux, uy, uz = u[..., 0], u[..., 1], u[..., 2]
     th = kappa * ux
     c = jnp.cos(th)
     # -(1/k + u_y) sin(k u_x) = -(1 + k u_y) u_x sinc(k u_x)
     x = -(1.0 + kappa * uy) * ux * sin_over(th)
     # (1/k + u_y) cos(k u_x) - 1/k = u_y cos(k u_x) - (k u_x^2 / 2) sinc(k u_x / 2)^2
     y = uy * c - 0.5 * kappa * ux * ux * sin_over(0.5 * th) ** 2
-    return jnp.stack([x, y, uz])
+    return jnp.stack([x, y, uz], axis=-1)
 
 
 def bend_jacobian(u: Array, kappa: Array) -> Array:
-    """dB/du (3, 3): the corrected paper's Q-bar (eqn QSE3), det = -(1 + kappa u_y).
+    """dB/du (..., 3, 3): the corrected paper's Q-bar (eqn QSE3), det = -(1 + kappa u_y).
 
     Columns are d/du_x (along the centreline) and d/du_y (radial), then z.
     """
-    ux, uy = u[0], u[1]
+    u = jnp.asarray(u, jnp.float64)
+    ux, uy = u[..., 0], u[..., 1]
     th = kappa * ux
     c, s = jnp.cos(th), jnp.sin(th)
     r = 1.0 + kappa * uy
     zero = jnp.zeros_like(th)
     one = jnp.ones_like(th)
-    return jnp.array(
-        [
-            [-r * c, -s, zero],
-            [-r * s, c, zero],
-            [zero, zero, one],
-        ]
-    )
+    return _rows([-r * c, -s, zero], [-r * s, c, zero], [zero, zero, one])
 
 
-def _polar(v: Array, kappa: Array) -> tuple[Array, Array, Array, Array]:
-    """a = 1 + kappa y, b = -kappa x, R_T^2, and a guarded R_T."""
-    x, y = v[0], v[1]
+def _polar(v: Array, kappa: Array) -> tuple[Array, Array, Array]:
+    """a = 1 + kappa y, b = -kappa x and R_T = sqrt(a^2 + b^2), overflow-free.
+
+    R_T is evaluated as m sqrt((a/m)^2 + (b/m)^2) with m = max(|a|, |b|) held
+    constant in the derivative (the expression equals R_T for every m > 0, so its
+    derivatives are exact), so it neither overflows for huge |v| nor underflows.
+    The centre of curvature (a = b = 0, R_T = 0) lies outside every valid body; it
+    is guarded (R_T floored at sqrt(tiny), zero derivative) so that values and
+    derivatives stay finite if an iterate lands there.
+    """
+    x, y = v[..., 0], v[..., 1]
     a = 1.0 + kappa * y
     b = -kappa * x
-    r2 = b * b + a * a
-    tiny = jnp.finfo(v.dtype).tiny
-    # The centre of curvature (R_T = 0) lies outside every valid body; guard it
-    # so that values and derivatives stay finite if an iterate lands there.
-    r = jnp.sqrt(jnp.maximum(r2, tiny))
-    return a, b, r2, r
+    tiny = jnp.finfo(jnp.float64).tiny
+    m = jnp.maximum(jnp.abs(a), jnp.abs(b))
+    ok = m > tiny
+    m_safe = jax.lax.stop_gradient(jnp.where(ok, m, 1.0))
+    a_s = jnp.where(ok, a, 1.0) / m_safe
+    b_s = jnp.where(ok, b, 0.0) / m_safe
+    r = jnp.where(ok, m_safe * jnp.sqrt(a_s * a_s + b_s * b_s), jnp.sqrt(tiny))
+    return a, b, jnp.maximum(r, jnp.sqrt(tiny))
 
 
 def unbend(v: Array, kappa: Array) -> Array:
     """B^{-1}(v) = (Delta_theta / kappa, (R_T - 1) / kappa, z), smooth in kappa.
 
-    For 1 + kappa y > 0 (the half plane holding the body) Delta_theta / kappa is
-    s * atan(t) / t with s = -x / (1 + kappa y), t = kappa s, which is exact for
-    every kappa including 0. Elsewhere kappa != 0 necessarily and atan2 / kappa is
-    used directly.
+    Delta_theta / kappa: for |kappa| >= 0.05 (every kappa, when kappa is a batch)
+    it is atan2(-kappa x, 1 + kappa y) / kappa, one transcendental per point. For
+    smaller |kappa| (a run-time branch on the scalar kappa, so kappa stays traced),
+    where 1 + kappa y > 0 and |t| < 1/2, t = -kappa x / (1 + kappa y), it is
+    s * atan(t) / t with s = -x / (1 + kappa y), which is exact for every kappa
+    including 0 and keeps d/dkappa free of the cancellation of
+    (d Delta_theta / dkappa) / kappa - Delta_theta / kappa^2; elsewhere kappa != 0
+    necessarily (|kappa x| >= |1 + kappa y| / 2 or kappa y <= -1) and atan2 / kappa is
+    used.
+
+    Note:
+        The split at |t| = 1/2 (rather than at 1 + kappa y = 0) keeps the automatic
+        derivatives accurate: for large |t|, d(s atan(t)/t) is the difference of two
+        O(1/t) terms equal to O(1/t^2), which loses all digits as 1 + kappa y -> 0+,
+        i.e. where the bend half-angle |kappa u_x| reaches pi / 2 (reachable for the
+        paper's bendable robot).
+
+    (R_T - 1) / kappa is evaluated as (kappa x^2 + 2 y + kappa y^2) / (R_T + 1)
+    (no cancellation, no 0/0 at kappa = 0) while R_T <= 2, and directly as
+    (R_T - 1) / kappa beyond (no cancellation there, R_T - 1 >= R_T / 2, and
+    kappa != 0 necessarily); the direct form cannot overflow for huge |v|.
     """
-    x, y, z = v[0], v[1], v[2]
-    a, b, r2, r = _polar(v, kappa)
-    front = a > 0
-    a_f = jnp.where(front, a, 1.0)
-    s = -x / a_f
-    x_front = s * atan_over(kappa * s)
-    k_back = jnp.where(front, 1.0, kappa)
-    ok = r2 > jnp.finfo(v.dtype).tiny
-    b_back = jnp.where(front | ~ok, 0.0, b)
-    a_back = jnp.where(front, -1.0, jnp.where(ok, a, -1.0))
-    x_back = jnp.arctan2(b_back, a_back) / k_back
-    X = jnp.where(front, x_front, x_back)
-    Y = (kappa * x * x + 2.0 * y + kappa * y * y) / (r + 1.0)
-    return jnp.stack([X, Y, z])
+    v = jnp.asarray(v, jnp.float64)
+    kappa = jnp.asarray(kappa, jnp.float64)
+    bent_enough = jnp.all(jnp.abs(kappa) >= _KAPPA_SERIES)
+    return jax.lax.cond(bent_enough, _unbend_atan2, _unbend_series, v, kappa)
+
+
+def _angle_atan2(a, b, r, kappa):
+    """Delta_theta / kappa = atan2(b, a) / kappa where kappa != 0 (guarded at R_T = 0)."""
+    ok = r > jnp.sqrt(jnp.finfo(jnp.float64).tiny)
+    k_safe = jnp.where(kappa == 0, 1.0, kappa)
+    return jnp.arctan2(jnp.where(ok, b, 0.0), jnp.where(ok, a, -1.0)) / k_safe
+
+
+def _radial(x, y, a, r, kappa):
+    """(R_T - 1) / kappa without cancellation or overflow (see :func:`unbend`)."""
+    far = r > 2.0
+    # Double-where: each branch gets harmless inputs where it is not taken, so
+    # neither its value nor its derivative can overflow or divide by zero.
+    k_far = jnp.where(far, kappa, 1.0)
+    y_far = (jnp.where(far, r, 2.0) - 1.0) / k_far
+    x_n = jnp.where(far, 0.0, x)
+    y_n = jnp.where(far, 0.0, y)
+    a_n = 1.0 + kappa * y_n
+    r_n = jnp.where(far, 1.0, r)
+    # kappa x^2 + 2 y + kappa y^2 = (kappa x) x + y (1 + a), each factor bounded here.
+    y_near = ((kappa * x_n) * x_n + y_n * (1.0 + a_n)) / (r_n + 1.0)
+    return jnp.where(far, y_far, y_near)
+
+
+def _unbend_atan2(v: Array, kappa: Array) -> Array:
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    a, b, r = _polar(v, kappa)
+    big_x = _angle_atan2(a, b, r, kappa)
+    return jnp.stack([big_x, _radial(x, y, a, r, kappa), z], axis=-1)
+
+
+def _unbend_series(v: Array, kappa: Array) -> Array:
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    a, b, r = _polar(v, kappa)
+    # series branch: a > 0 and |b| < a / 2 (so |t| < 1/2); double-where guards give
+    # each branch harmless inputs where it is not taken (finite values and derivatives)
+    series = (a > 0) & (2.0 * jnp.abs(b) < a)
+    a_s = jnp.where(series, a, 1.0)
+    x_s = jnp.where(series, x, 0.0)
+    s = -x_s / a_s
+    x_series = s * atan_over(kappa * s)
+    # kappa != 0 wherever the atan2 branch is taken; harmless inputs elsewhere
+    x_polar = _angle_atan2(
+        jnp.where(series, 1.0, a), jnp.where(series, 0.0, b), jnp.where(series, 1.0, r), kappa
+    )
+    big_x = jnp.where(series, x_series, x_polar)
+    return jnp.stack([big_x, _radial(x, y, a, r, kappa), z], axis=-1)
+
+
+def _ratios(v: Array, kappa: Array) -> tuple[Array, Array, Array]:
+    """ca = a / R_T, cb = kappa x / R_T (both bounded by 1) and R_T."""
+    v = jnp.asarray(v, jnp.float64)
+    a, _, r = _polar(v, kappa)
+    return a / r, kappa * v[..., 0] / r, r
 
 
 def unbend_jacobian(v: Array, kappa: Array) -> Array:
-    """d(B^{-1})/dv (3, 3) in closed form: the inverse of the bend Jacobian.
+    """d(B^{-1})/dv (..., 3, 3) in closed form: the inverse of the bend Jacobian.
 
         dX/dx = -a / R^2,    dX/dy = kappa x / R^2
         dY/dx = kappa x / R, dY/dy = a / R,         a = 1 + kappa y
 
     No kappa in any denominator, so it is smooth through kappa = 0 (where it is
-    diag(-1, 1, 1)).
+    diag(-1, 1, 1)). Evaluated with the bounded ratios a / R and kappa x / R so
+    that nothing overflows for huge |v|.
     """
-    x = v[0]
-    a, _, _, r = _polar(v, kappa)
-    r2 = r * r
-    kx = kappa * x
-    zero = jnp.zeros_like(a)
-    one = jnp.ones_like(a)
-    return jnp.array(
-        [
-            [-a / r2, kx / r2, zero],
-            [kx / r, a / r, zero],
-            [zero, zero, one],
-        ]
-    )
+    ca, cb, r = _ratios(v, kappa)
+    zero = jnp.zeros_like(ca)
+    one = jnp.ones_like(ca)
+    return _rows([-ca / r, cb / r, zero], [cb, ca, zero], [zero, zero, one])
+
+
+def unbend_jacobian_transpose_apply(v: Array, kappa: Array, g: Array) -> Array:
+    """J^T g with J = d(B^{-1})/dv, elementwise (no 3 x 3 matrices formed), (..., 3).
+
+    This is the chain rule grad F(v) = J^T grad N(B^{-1}(v)).
+    """
+    ca, cb, r = _ratios(v, kappa)
+    gx, gy, gz = g[..., 0], g[..., 1], g[..., 2]
+    return jnp.stack([-gx * ca / r + gy * cb, gx * cb / r + gy * ca, gz], axis=-1)
 
 
 def unbend_hessian(v: Array, kappa: Array) -> Array:
-    """Second derivatives d^2(B^{-1})_k / dv_i dv_j, shape (3, 3, 3) [k, i, j].
+    """Second derivatives d^2(B^{-1})_k / dv_i dv_j, shape (..., 3, 3, 3) [k, i, j].
 
     X_xx = 2 k^2 x a / R^4, X_xy = k (a^2 - k^2 x^2) / R^4, X_yy = -X_xx
     Y_xx = k a^2 / R^3,     Y_xy = -k^2 x a / R^3,         Y_yy = k^3 x^2 / R^3
+
+    evaluated with the bounded ratios ca = a / R, cb = k x / R (e.g.
+    X_xx = 2 k ca cb / R^2) so that nothing overflows for huge |v|.
     """
-    x = v[0]
-    a, _, _, r = _polar(v, kappa)
+    ca, cb, r = _ratios(v, kappa)
     k = kappa
-    r3 = r**3
-    r4 = r**4
-    xxx = 2.0 * k * k * x * a / r4
-    xxy = k * (a * a - k * k * x * x) / r4
-    yxx = k * a * a / r3
-    yxy = -k * k * x * a / r3
-    yyy = k**3 * x * x / r3
-    zero = jnp.zeros_like(a)
-    hx = jnp.array([[xxx, xxy, zero], [xxy, -xxx, zero], [zero, zero, zero]])
-    hy = jnp.array([[yxx, yxy, zero], [yxy, yyy, zero], [zero, zero, zero]])
-    hz = jnp.zeros((3, 3), dtype=v.dtype)
-    return jnp.stack([hx, hy, hz])
+    xxx = 2.0 * k * ca * cb / r / r
+    xxy = k * (ca * ca - cb * cb) / r / r
+    yxx = k * ca * ca / r
+    yxy = -k * cb * ca / r
+    yyy = k * cb * cb / r
+    zero = jnp.zeros_like(ca)
+    hx = _rows([xxx, xxy, zero], [xxy, -xxx, zero], [zero, zero, zero])
+    hy = _rows([yxx, yxy, zero], [yxy, yyy, zero], [zero, zero, zero])
+    hz = jnp.zeros_like(hx)
+    return jnp.stack([hx, hy, hz], axis=-3)

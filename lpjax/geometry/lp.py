@@ -16,10 +16,22 @@ Note:
     Using |x_i| makes every real p >= 1 valid (the paper's even p are a special
     case).
 
-Each function is written for one point and vectorised with ``jnp.vectorize``:
-``x`` (..., n), ``sigma`` (..., n) and ``p`` (...) broadcast against each other
-explicitly, so the functions are safe under ``jax_numpy_rank_promotion="raise"``.
-``p`` is traced: changing it does not recompile.
+Evaluation (one pass for value and gradient). With r_i = a_i / m in [0, 1] and
+S = sum_i r_i^p in [1, n]:
+
+    N = m S^(1/p),      (a_i / N)^(p-1) = r_i^(p-1) * S^(1/p) / S,
+
+so a point costs one log and one exp per coordinate (r_i^(p-1) = exp((p-1) log r_i),
+r_i^p = r_i^(p-1) r_i) and one log and one exp for S^(1/p), all shared between the
+value and the gradient (:func:`lp_norm_and_grad`). Zero coordinates are guarded
+with a double where (no log 0 is formed), and the powers carry a custom JVP
+written with powers (d r^e = e r^(e-1) dr + r^e log r de), so derivatives in x,
+sigma and p are exact, finite and well scaled to every order.
+
+Inputs broadcast explicitly: ``x`` (..., n), ``sigma`` (..., n), ``p`` (...), so the
+functions are safe under ``jax_numpy_rank_promotion="raise"``. The n coordinates are
+handled as n separate arrays (structure of arrays), which XLA vectorises far
+better than reductions over a minor axis of length 3.
 """
 
 from __future__ import annotations
@@ -28,57 +40,122 @@ import jax
 import jax.numpy as jnp
 
 from .. import _config  # noqa: F401  (x64)
-from .._batch import vectorize
+from .._batch import broadcast_batch
 
 Array = jax.Array
 
 
-def _norm1(x: Array, sigma: Array, p: Array) -> Array:
-    a = jnp.abs(x) / sigma
-    m = jnp.max(a)
+# Powers with a custom JVP, d r^e = e r^(e-1) dr + r^e log r de, written with powers
+# (never e / r): derivatives of every order stay as well scaled as the values, e.g.
+# near the origin, where r = a / m is differentiated with tangents ~ 1 / |x|.
+Arrays = tuple[Array, ...]
+
+
+def _power1(r: Array, e: Array) -> Array:
+    """r^e = exp(e log r) for r >= 0, with the limits at r = 0 (0, 1 or inf)."""
+    pos = r > 0
+    power = jnp.exp(e * jnp.log(jnp.where(pos, r, 1.0)))
+    return jnp.where(pos, power, jnp.where(e > 0, 0.0, jnp.where(e == 0, 1.0, jnp.inf)))
+
+
+def _log_r(r: Array) -> Array:
+    """log r where r > 0, and 0 at r = 0 (where r^e log r -> 0 multiplies it)."""
+    pos = r > 0
+    return jnp.where(pos, jnp.log(jnp.where(pos, r, 1.0)), 0.0)
+
+
+@jax.custom_jvp
+def _pow(rs: Arrays, e: Array) -> Arrays:
+    """r^e for each r >= 0 in ``rs`` (the n coordinates); e traced."""
+    return tuple(_power1(r, e) for r in rs)
+
+
+def _dpow_dr(rs: Arrays, e: Array) -> Arrays:
+    """e r^(e-1) for each r, exactly 0 for e = 0 (no 0 * inf at r = 0)."""
+    lower = _pow(rs, jnp.where(e == 0, 1.0, e) - 1.0)
+    return tuple(jnp.where(e == 0, 0.0, e * y) for y in lower)
+
+
+@_pow.defjvp
+def _pow_jvp(primals, tangents):
+    rs, e = primals
+    drs, de = tangents
+    ys = _pow(rs, e)
+    slopes = _dpow_dr(rs, e)
+    dys = tuple(
+        k * dr + y * _log_r(r) * de for r, y, k, dr in zip(rs, ys, slopes, drs, strict=True)
+    )
+    return ys, dys
+
+
+@jax.custom_jvp
+def _powers(rs: Arrays, p: Array) -> tuple[Arrays, Arrays]:
+    """(r^p, r^(p-1)) for each r >= 0: one log and one exp each (r^p = r^(p-1) r)."""
+    rpm1 = _pow(rs, p - 1.0)
+    return tuple(t * r for t, r in zip(rpm1, rs, strict=True)), rpm1
+
+
+@_powers.defjvp
+def _powers_jvp(primals, tangents):
+    # Differentiate each power on its own: the product rule on r^(p-1) r would form
+    # (p-1) r^(p-2) * r = inf * 0 at r = 0 for p < 2, where d(r^p) = p r^(p-1) dr is 0.
+    rs, p = primals
+    drs, dp = tangents
+    rp, rpm1 = _powers(rs, p)
+    slopes = _dpow_dr(rs, p - 1.0)
+    d_rp, d_rpm1 = [], []
+    for r, dr, y, t, k in zip(rs, drs, rp, rpm1, slopes, strict=True):
+        lr = _log_r(r)
+        d_rp.append(p * t * dr + y * lr * dp)
+        d_rpm1.append(k * dr + t * lr * dp)
+    return (rp, rpm1), (tuple(d_rp), tuple(d_rpm1))
+
+
+def _parts(x: Array, sigma: Array, p: Array):
+    """Shared intermediates of N and dN/dx, coordinates as a list of arrays."""
+    x = jnp.asarray(x, jnp.float64)
+    sigma = jnp.asarray(sigma, jnp.float64)
+    p = jnp.asarray(p, jnp.float64)
+    if p.ndim:  # a batch of exponents; a scalar p stays scalar (nothing to broadcast)
+        x, sigma, p = broadcast_batch([x, sigma, p], [1, 1, 0])
+    else:
+        x, sigma = broadcast_batch([x, sigma], [1, 1])
+    n = x.shape[-1]
+    xs = [x[..., i] for i in range(n)]
+    ss = [sigma[..., i] for i in range(n)]
+    a = [jnp.abs(xi) / si for xi, si in zip(xs, ss, strict=True)]
+    m = a[0]
+    for ai in a[1:]:
+        m = jnp.maximum(m, ai)
     safe = m > 0
-    # Double-where guard: at the origin use a harmless scale so no 0/0 is formed.
-    # m is held constant in the derivative: m * S(a/m)^(1/p) equals N(a) for every
-    # m > 0, so all derivatives are exact and we never differentiate through max.
+    # Double-where guard: at the origin use r_i = 1 (S = n), so no 0/0 or log 0 is
+    # formed. m is held constant in the derivative: m S(a/m)^(1/p) equals N(a) for
+    # every m > 0, so all derivatives are exact and we never differentiate max.
     m_safe = jax.lax.stop_gradient(jnp.where(safe, m, 1.0))
-    r = jnp.where(safe, a / m_safe, 0.5)
-    n = m_safe * jnp.sum(r**p) ** (1.0 / p)
-    return jnp.where(safe, n, 0.0)
+    r = [jnp.where(safe, ai / m_safe, 1.0) for ai in a]
+    rp, rpm1 = _powers(tuple(r), p)  # r_i^p, r_i^(p-1)
+    big_s = rp[0]
+    for rpi in rp[1:]:
+        big_s = big_s + rpi
+    q = jnp.exp(jnp.log(big_s) / p)  # S^(1/p) = N / m, in [1, n^(1/p)]
+    nan = jnp.isnan(m)
+    return xs, ss, m_safe, safe, nan, rp, rpm1, big_s, q
 
 
-def _grad1(x: Array, sigma: Array, p: Array) -> Array:
-    a = jnp.abs(x) / sigma
-    n = _norm1(x, sigma, p)
-    safe = n > 0
-    n_safe = jnp.where(safe, n, 1.0)
-    g = jnp.sign(x) / sigma * (a / n_safe) ** (p - 1.0)
-    return jnp.where(safe, g, 0.0)
+def _value(m_safe, safe, nan, q):
+    # m is 0 (origin) or NaN (NaN input) when not safe: return 0 at the origin but
+    # let NaN propagate, so a NaN point is never reported as lying on the body.
+    return jnp.where(safe, m_safe * q, jnp.where(nan, jnp.nan, 0.0))
 
 
-def _hess1(x: Array, sigma: Array, p: Array) -> Array:
-    a = jnp.abs(x) / sigma
-    n = _norm1(x, sigma, p)
-    safe = n > 0
-    n_safe = jnp.where(safe, n, 1.0)
-    g = _grad1(x, sigma, p)
-    diag = (a / n_safe) ** (p - 2.0) / sigma**2
-    h = (p - 1.0) / n_safe * (jnp.diag(diag) - jnp.outer(g, g))
-    return jnp.where(safe, h, 0.0)
-
-
-def _vectorised(kernel, signature):
-    vk = vectorize(kernel, signature)
-
-    def f(x, sigma, p):
-        x = jnp.asarray(x, dtype=jnp.float64)
-        return vk(x, jnp.asarray(sigma, dtype=x.dtype), jnp.asarray(p, dtype=x.dtype))
-
-    return f
-
-
-_norm_v = _vectorised(_norm1, "(n),(n),()->()")
-_grad_v = _vectorised(_grad1, "(n),(n),()->(n)")
-_hess_v = _vectorised(_hess1, "(n),(n),()->(n,n)")
+def _gradient(xs, ss, safe, nan, rpm1, big_s, q):
+    c = q / big_s  # (m / N)^(p-1) = S^(1/p) / S
+    fill = jnp.where(nan, jnp.nan, 0.0)
+    g = [
+        jnp.where(safe, jnp.sign(xi) / si * ti * c, fill)
+        for xi, si, ti in zip(xs, ss, rpm1, strict=True)
+    ]
+    return jnp.stack(g, axis=-1)
 
 
 def lp_norm(x: Array, sigma: Array, p: Array | float) -> Array:
@@ -92,7 +169,8 @@ def lp_norm(x: Array, sigma: Array, p: Array | float) -> Array:
     Returns:
         N(x), shape (...). Exactly 0 at the origin, with gradient 0 there.
     """
-    return _norm_v(x, sigma, p)
+    _, _, m_safe, safe, nan, _, _, _, q = _parts(x, sigma, p)
+    return _value(m_safe, safe, nan, q)
 
 
 def lp_norm_grad(x: Array, sigma: Array, p: Array | float) -> Array:
@@ -100,7 +178,14 @@ def lp_norm_grad(x: Array, sigma: Array, p: Array | float) -> Array:
 
     dN/dx_i = sign(x_i) / sigma_i * (a_i / N)^(p-1), with a_i = |x_i| / sigma_i.
     """
-    return _grad_v(x, sigma, p)
+    xs, ss, _, safe, nan, _, rpm1, big_s, q = _parts(x, sigma, p)
+    return _gradient(xs, ss, safe, nan, rpm1, big_s, q)
+
+
+def lp_norm_and_grad(x: Array, sigma: Array, p: Array | float) -> tuple[Array, Array]:
+    """(N(x), dN/dx) in one pass: the shared powers are computed once."""
+    xs, ss, m_safe, safe, nan, _, rpm1, big_s, q = _parts(x, sigma, p)
+    return _value(m_safe, safe, nan, q), _gradient(xs, ss, safe, nan, rpm1, big_s, q)
 
 
 def lp_norm_hess(x: Array, sigma: Array, p: Array | float) -> Array:
@@ -108,9 +193,34 @@ def lp_norm_hess(x: Array, sigma: Array, p: Array | float) -> Array:
 
         H_ij = (p - 1) / N * (delta_ij (a_i / N)^(p-2) / sigma_i^2 - g_i g_j)
 
-    with g = dN/dx. N is positively homogeneous of degree 1, so H x = 0. For
+    with g = dN/dx; the diagonal is evaluated as
+    (p - 1) / N (a_i / N)^(p-2) / sigma_i^2 sum_{j != i} (a_j / N)^p, free of the
+    cancellation of the difference. N is positively homogeneous of degree 1, so H x = 0. For
     1 <= p < 2 the diagonal term is unbounded where a coordinate vanishes (the
     norm is not twice differentiable there); for p >= 2 it is finite everywhere
     except at the origin, where we return 0.
     """
-    return _hess_v(x, sigma, p)
+    xs, ss, m_safe, safe, nan, rp, rpm1, big_s, q = _parts(x, sigma, p)
+    n = _value(m_safe, safe, nan, q)
+    g = _gradient(xs, ss, safe, nan, rpm1, big_s, q)
+    p = broadcast_batch([jnp.asarray(p, jnp.float64), n], [0, 0])[0]
+    n_safe = jnp.where(safe, n, 1.0)
+    # Diagonal without cancellation: with t_i = a_i / N, sum_j t_j^p = 1, so
+    # t_i^(p-2) / sigma_i^2 - g_i^2 = t_i^(p-2) / sigma_i^2 * sum_{j != i} t_j^p
+    # (the plain difference loses every digit in the dominant coordinate).
+    # t_i = 0 gives t_i^(p-2) = 0 (p > 2), 1 (p = 2) or inf (p < 2); t_j^p = r_j^p / S.
+    w = [rpi / big_s for rpi in rp]
+    t = [jnp.abs(xi) / si / n_safe for xi, si in zip(xs, ss, strict=True)]
+    k = len(xs)
+    tpm2 = _pow(tuple(t), p - 2.0)
+    diag = [tpm2[i] / ss[i] ** 2 * sum(w[j] for j in range(k) if j != i) for i in range(k)]
+    outer = -g[..., :, None] * g[..., None, :]
+    eye = jnp.broadcast_to(jnp.eye(k, dtype=bool), outer.shape)
+    bracket = jnp.where(
+        eye, jnp.broadcast_to(jnp.stack(diag, -1)[..., :, None], outer.shape), outer
+    )
+    # Divide last: for tiny N (e.g. 1e-307) (p - 1) / N overflows, and inf times an
+    # exact 0 of the bracket would give NaN where the true entry is finite (or 0).
+    h = ((p - 1.0)[..., None, None] * bracket) / n_safe[..., None, None]
+    fill = jnp.where(nan, jnp.nan, 0.0)[..., None, None]
+    return jnp.where(safe[..., None, None], h, fill)

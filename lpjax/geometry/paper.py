@@ -24,11 +24,13 @@ Array = jax.Array
 
 def theta_literal(v: Array, kappa: Array) -> Array:
     """theta_T(v) = arctan((kappa y + 1) / (kappa x)) (eqn theta_polar, literal)."""
+    v = jnp.asarray(v, jnp.float64)  # jnp division: x = 0 gives +-inf -> +-pi/2, no warning
     return jnp.arctan((kappa * v[..., 1] + 1.0) / (kappa * v[..., 0]))
 
 
 def radius_literal(v: Array, kappa: Array) -> Array:
     """R_T(v) = sqrt((kappa x)^2 + (kappa y + 1)^2) (eqn R_polar)."""
+    v = jnp.asarray(v, jnp.float64)
     return jnp.sqrt((kappa * v[..., 0]) ** 2 + (kappa * v[..., 1] + 1.0) ** 2)
 
 
@@ -60,7 +62,9 @@ def bend_literal(u: Array, half_lengths: Array, kappa: Array) -> Array:
 
 def v_literal(v: Array, half_lengths: Array, p: Array) -> Array:
     """V of eqn V_regular, literally: sign(v) |v|^(p-1) / sigma^p (overflows at large p)."""
-    return jnp.sign(v) * jnp.abs(v) ** (p - 1.0) / jnp.asarray(half_lengths) ** p
+    v = jnp.asarray(v, jnp.float64)
+    s = jnp.broadcast_to(jnp.asarray(half_lengths, jnp.float64), v.shape)  # explicit batch
+    return jnp.sign(v) * jnp.abs(v) ** (p - 1.0) / s**p
 
 
 def q_literal(v: Array, kappa: Array) -> Array:

@@ -20,10 +20,9 @@ import numpy as np
 
 from .. import _config  # noqa: F401  (x64)
 from .. import _validate as V
-from .._batch import vectorize
 from .._pytree import build, is_concrete, pytree_dataclass
 from . import bent as _bent
-from .lp import lp_norm, lp_norm_grad, lp_norm_hess
+from .lp import lp_norm, lp_norm_and_grad, lp_norm_grad, lp_norm_hess
 
 Array = jax.Array
 
@@ -72,6 +71,10 @@ class Shape:
 
     def hess(self, v: Array) -> Array:  # pragma: no cover - interface
         raise NotImplementedError
+
+    def level_and_grad(self, v: Array) -> tuple[Array, Array]:
+        """(level(v), grad(v)) in one pass over the points (shared intermediates)."""
+        return self.level(v), self.grad(v)  # pragma: no cover - overridden
 
     def surface_grid(self, n: int = 24) -> Array:  # pragma: no cover - interface
         raise NotImplementedError
@@ -141,6 +144,11 @@ class Cuboid(Shape):
         V.check_last_dim("v", v, 3)
         return lp_norm_hess(v, self.half_lengths, self.p)
 
+    def level_and_grad(self, v: Array) -> tuple[Array, Array]:
+        """(level, grad) in one pass: the powers are shared (see :mod:`lpjax.geometry.lp`)."""
+        V.check_last_dim("v", v, 3)
+        return lp_norm_and_grad(v, self.half_lengths, self.p)
+
     def surface_grid(self, n: int = 24) -> Array:
         """Surface patches (6, n, n, 3): a grid on each box face projected radially."""
         box = jnp.asarray(_face_grid(n)) * jnp.broadcast_to(self.half_lengths, (6, n, n, 3))
@@ -198,30 +206,14 @@ def max_valid_curvature(half_lengths: Any) -> float:
     return float(min(1.0 / s[1], math.pi / s[0]))
 
 
-def _bent_level1(v, sigma, kappa, p):
-    return lp_norm(_bent.unbend(v, kappa), sigma, p)
-
-
-def _bent_grad1(v, sigma, kappa, p):
-    u = _bent.unbend(v, kappa)
-    return _bent.unbend_jacobian(v, kappa).T @ lp_norm_grad(u, sigma, p)
-
-
-def _bent_hess1(v, sigma, kappa, p):
+def _bent_hess(v, sigma, kappa, p):
+    """J^T H_N J + sum_k dN/du_k d^2 u_k / dv^2 at u = B^{-1}(v), batched."""
     u = _bent.unbend(v, kappa)
     j = _bent.unbend_jacobian(v, kappa)
     g = lp_norm_grad(u, sigma, p)
     h = lp_norm_hess(u, sigma, p)
-    return j.T @ h @ j + jnp.einsum("k,kij->ij", g, _bent.unbend_hessian(v, kappa))
-
-
-_bent_level = vectorize(_bent_level1, "(n),(n),(),()->()")
-_bent_grad = vectorize(_bent_grad1, "(n),(n),(),()->(n)")
-_bent_hess = vectorize(_bent_hess1, "(n),(n),(),()->(n,n)")
-_bend = vectorize(_bent.bend, "(n),()->(n)")
-_unbend = vectorize(_bent.unbend, "(n),()->(n)")
-_bend_jac = vectorize(_bent.bend_jacobian, "(n),()->(n,n)")
-_unbend_jac = vectorize(_bent.unbend_jacobian, "(n),()->(n,n)")
+    jhj = jnp.einsum("...ki,...kl,...lj->...ij", j, h, j)
+    return jhj + jnp.einsum("...k,...kij->...ij", g, _bent.unbend_hessian(v, kappa))
 
 
 @pytree_dataclass
@@ -276,15 +268,29 @@ class BentCuboid(Shape):
         scale = 3.0 ** (1.0 / jnp.asarray(p, dtype=jnp.float64))
         return cls(jnp.asarray(half_lengths, dtype=jnp.float64) * scale, curvature, p)
 
+    # The kernels in lpjax.geometry.bent are elementwise on the coordinate arrays and
+    # take the scalar curvature (so unbend's run-time choice of angle formula is a
+    # real branch, not a per-point select), and the Lp norm is called once on the
+    # whole batch.
     def level(self, v: Array) -> Array:
         """F(v), shape (...)."""
         V.check_last_dim("v", v, 3)
-        return _bent_level(jnp.asarray(v, jnp.float64), self.half_lengths, self.curvature, self.p)
+        u = _bent.unbend(v, self.curvature)
+        return lp_norm(u, self.half_lengths, self.p)
 
     def grad(self, v: Array) -> Array:
         """Analytic gradient dF/dv = J^T grad N (J = dB^{-1}/dv), shape (..., 3)."""
         V.check_last_dim("v", v, 3)
-        return _bent_grad(jnp.asarray(v, jnp.float64), self.half_lengths, self.curvature, self.p)
+        u = _bent.unbend(v, self.curvature)
+        g = lp_norm_grad(u, self.half_lengths, self.p)
+        return _bent.unbend_jacobian_transpose_apply(v, self.curvature, g)
+
+    def level_and_grad(self, v: Array) -> tuple[Array, Array]:
+        """(F(v), grad F(v)) in one pass over the points."""
+        V.check_last_dim("v", v, 3)
+        u = _bent.unbend(v, self.curvature)
+        n, g = lp_norm_and_grad(u, self.half_lengths, self.p)
+        return n, _bent.unbend_jacobian_transpose_apply(v, self.curvature, g)
 
     def hess(self, v: Array) -> Array:
         """Analytic Hessian J^T H_N J + sum_k dN/du_k d^2 u_k/dv^2, (..., 3, 3)."""
@@ -294,22 +300,22 @@ class BentCuboid(Shape):
     def bend(self, u: Array) -> Array:
         """Forward bend map B: unbent body coordinates (..., 3) -> robot frame."""
         V.check_last_dim("u", u, 3)
-        return _bend(jnp.asarray(u, jnp.float64), self.curvature)
+        return _bent.bend(u, self.curvature)
 
     def unbend(self, v: Array) -> Array:
         """Inverse bend map B^{-1}: robot-frame points (..., 3) -> unbent coordinates."""
         V.check_last_dim("v", v, 3)
-        return _unbend(jnp.asarray(v, jnp.float64), self.curvature)
+        return _bent.unbend(v, self.curvature)
 
     def bend_jacobian(self, u: Array) -> Array:
         """dB/du at unbent coordinates, (..., 3, 3) (the corrected Q-bar)."""
         V.check_last_dim("u", u, 3)
-        return _bend_jac(jnp.asarray(u, jnp.float64), self.curvature)
+        return _bent.bend_jacobian(u, self.curvature)
 
     def unbend_jacobian(self, v: Array) -> Array:
         """d(B^{-1})/dv at robot-frame points, (..., 3, 3) (= Q-bar^{-1})."""
         V.check_last_dim("v", v, 3)
-        return _unbend_jac(jnp.asarray(v, jnp.float64), self.curvature)
+        return _bent.unbend_jacobian(v, self.curvature)
 
     def unbent(self) -> Cuboid:
         """The straight Lp cuboid this body is bent from (same sigma and p)."""

@@ -1,0 +1,170 @@
+"""Throughput of the geometry kernel: body level + gradient for 10^6 points.
+
+Compares ``jax.jit`` of ``shape.level`` + ``shape.grad`` (the public, vectorised API;
+float64) with a straightforward vectorised numpy implementation of the same
+mathematics (overflow-free scaled Lp norm, its bounded gradient, the
+cancellation-free inverse bend map and its closed-form Jacobian), measured in the
+same run on the same points. Compile time is measured separately
+(``jax.jit(f).lower(...).compile()``); run times are medians over repeats.
+
+Prints one JSON object per line: the compile time, the timing of each
+implementation (median, min, max, interquartile range over repeats, points/s), and
+the speed-up jax / numpy. Not a test: nothing is asserted.
+
+    .venv/bin/python benchmarks/geometry.py [--points N] [--repeats R]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import lpjax  # noqa: F401  (x64)
+from lpjax.geometry import BentCuboid, Cuboid
+
+
+# ----------------------------------------------------------------------------- numpy peer
+def np_lp_level_grad(x, sigma, p):
+    """Weighted Lp norm and its gradient, vectorised numpy, scaled so p = 200 is safe."""
+    a = np.abs(x) / sigma
+    m = a.max(axis=-1, keepdims=True)
+    safe = m > 0
+    m_safe = np.where(safe, m, 1.0)
+    n = m_safe * np.sum((a / m_safe) ** p, axis=-1, keepdims=True) ** (1.0 / p)
+    n = np.where(safe, n, 0.0)
+    n_safe = np.where(safe, n, 1.0)
+    g = np.where(safe, np.sign(x) / sigma * (a / n_safe) ** (p - 1.0), 0.0)
+    return n[..., 0], g
+
+
+def np_bent_level_grad(v, sigma, kappa, p):
+    """F(v) = ||B^{-1}(v)|| and J^T grad N, vectorised numpy (kappa != 0 here)."""
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    a = 1.0 + kappa * y
+    b = -kappa * x
+    r = np.hypot(a, b)
+    big_x = np.arctan2(b, a) / kappa
+    big_y = (kappa * x * x + y * (1.0 + a)) / (r + 1.0)
+    u = np.stack([big_x, big_y, z], axis=-1)
+    n, gu = np_lp_level_grad(u, sigma, p)
+    r2 = r * r
+    gx = gu[:, 0] * (-a / r2) + gu[:, 1] * (kappa * x / r)
+    gy = gu[:, 0] * (kappa * x / r2) + gu[:, 1] * (a / r)
+    return n, np.stack([gx, gy, gu[:, 2]], axis=-1)
+
+
+# ----------------------------------------------------------------------------- timing
+def timed_pair(fn_a, fn_b, repeats):
+    """Interleaved repeats (a, b, a, b, ...): on a shared machine both see the same load."""
+    times_a, times_b = [], []
+    out_a = out_b = None
+    for _ in range(repeats):
+        for fn, times in ((fn_a, times_a), (fn_b, times_b)):
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(fn())
+            times.append(time.perf_counter() - t0)
+            if fn is fn_a:
+                out_a = out
+            else:
+                out_b = out
+    return np.array(times_a), out_a, np.array(times_b), out_b
+
+
+def stats(times, n_points):
+    q1, med, q3 = np.percentile(times, [25, 50, 75])
+    return {
+        "median_s": float(med),
+        "min_s": float(times.min()),
+        "max_s": float(times.max()),
+        "iqr_s": float(q3 - q1),
+        "repeats": int(times.size),
+        "points_per_s": float(n_points / med),
+    }
+
+
+def emit(record):
+    print(json.dumps(record), flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--points", type=int, default=1_000_000)
+    parser.add_argument("--repeats", type=int, default=15)
+    args = parser.parse_args()
+    n = args.points
+    common = {
+        "n_points": n,
+        "dtype": "float64",
+        "backend": jax.default_backend(),
+        "device": str(jax.devices()[0].device_kind),
+        "cpu_count": os.cpu_count(),
+        "machine": platform.machine(),
+        "jax": jax.__version__,
+        "numpy": np.__version__,
+    }
+    rng = np.random.default_rng(0)
+    hl = np.array([2.0, 1.0, 1.0])
+    cases = [
+        ("Cuboid", Cuboid(hl, 200.0), {"half_lengths": hl.tolist(), "p": 200.0}),
+        (
+            "BentCuboid",
+            BentCuboid(hl, 0.3927, 200.0),
+            {"half_lengths": hl.tolist(), "curvature": 0.3927, "p": 200.0},
+        ),
+    ]
+
+    def level_and_grad(shape, v):
+        return shape.level_and_grad(v)  # one pass: the shared powers are computed once
+
+    for name, shape, params in cases:
+        # points in a box 1.5x the body: a mix of inside and outside
+        pts_np = rng.uniform(-1.5, 1.5, (n, 3)) * hl
+        pts = jnp.asarray(pts_np)
+        head = {"shape": name, **params, **common}
+
+        t0 = time.perf_counter()
+        compiled = jax.jit(level_and_grad).lower(shape, pts).compile()
+        emit({"name": "geometry_level_grad_compile", **head,
+              "compile_s": time.perf_counter() - t0, "unit": "s"})  # fmt: skip
+
+        run_jax = functools.partial(compiled, shape, pts)
+        if name == "Cuboid":
+            run_np = functools.partial(np_lp_level_grad, pts_np, hl, 200.0)
+        else:
+            run_np = functools.partial(np_bent_level_grad, pts_np, hl, 0.3927, 200.0)
+        jax.block_until_ready(run_jax())  # warm-up (allocator, caches)
+        run_np()
+        jax_times, (lv, gv), np_times, (ln, gn) = timed_pair(run_jax, run_np, args.repeats)
+        jax_stats = stats(jax_times, n)
+        np_stats = stats(np_times, n)
+        emit({"name": "geometry_level_grad", "impl": "jax.jit(shape.level_and_grad)", **head,
+              **jax_stats, "unit": "s"})  # fmt: skip
+        emit({"name": "geometry_level_grad", "impl": "numpy (vectorised)", **head,
+              **np_stats, "unit": "s"})  # fmt: skip
+
+        # same answers (so the comparison is of equal work)
+        emit(
+            {
+                "name": "geometry_level_grad_speedup",
+                **head,
+                "ratio_jax_over_numpy": np_stats["median_s"] / jax_stats["median_s"],
+                "ratio_of_paired_repeats_median": float(np.median(np_times / jax_times)),
+                "target_ratio": 20.0,
+                "max_rel_diff_level": float(
+                    np.max(np.abs(np.asarray(lv) - ln) / np.maximum(ln, 1e-300))
+                ),
+                "max_abs_diff_grad": float(np.max(np.abs(np.asarray(gv) - gn))),
+            }
+        )
+
+
+if __name__ == "__main__":
+    main()
