@@ -6,7 +6,7 @@ PIP    := $(PY) -m pip
 STAMP_RUN  := $(VENV)/.stamp-run
 STAMP_TEST := $(VENV)/.stamp-test
 
-.PHONY: demo test lint format bench clean
+.PHONY: demo test test-slow lint format bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -32,11 +32,16 @@ format: $(STAMP_TEST)
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
 
+# The default suite excludes tests marked slow (full planner solves, long oracle
+# runs); `make test-slow` runs only those.
 test: lint
-	$(PY) -m pytest -n 2 -q tests
+	$(PY) -m pytest -n 2 -q -m "not slow" tests
+
+test-slow: $(STAMP_TEST)
+	$(PY) -m pytest -n 2 -q -m slow tests
 
 bench: $(STAMP_TEST)
-	$(PY) benchmarks/geometry.py
+	$(PY) -m lpjax.cli bench --out out/bench
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -8,6 +8,7 @@ file, the field and what is allowed. The schema is documented in
 from __future__ import annotations
 
 import math
+import re
 import sys
 from importlib import resources
 from pathlib import Path
@@ -43,6 +44,14 @@ MAX_CONTROL_POINTS = 400
 MAX_ITERATIONS = 100_000
 MAX_COORD = 1e6
 MAX_P = 1000.0
+#: collocation points x obstacles: the number of closest-point blocks in the NLP.
+MAX_COLLISION_PAIRS = 20_000
+#: collocation x dense_samples x obstacles: clearance evaluations of the dense check.
+MAX_DENSE_CHECKS = 2_000_000
+MAX_FILE_BYTES = 4 * 1024 * 1024
+MAX_DESCRIPTION = 500
+#: Scenario and obstacle names: used in output folder names and JSON keys.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
 
 class ScenarioError(ValueError):
@@ -54,17 +63,31 @@ class _Ctx:
         self.source = source
 
     def fail(self, fld: str, msg: str) -> ScenarioError:
-        return ScenarioError(f"{self.source}: {fld}: {msg}")
+        # One line, always: the CLI prints the message as is.
+        return ScenarioError(" ".join(f"{self.source}: {fld}: {msg}".split()))
+
+
+def _key(k: Any) -> str:
+    """A key as shown in a message: plain names as is, anything else quoted and escaped
+    (a key with terminal control characters must not reach the terminal raw)."""
+    return k if isinstance(k, str) and re.fullmatch(r"[A-Za-z0-9_-]{1,64}", k) else _short(k, 40)
+
+
+def _short(v: Any, n: int = 60) -> str:
+    """repr(v), cut to n characters (an error line must stay one readable line)."""
+    r = repr(v)
+    return r if len(r) <= n else r[: n - 3] + "..."
 
 
 def _table(ctx: _Ctx, d: Any, fld: str, allowed: dict[str, bool]) -> dict[str, Any]:
     """Check ``d`` is a table whose keys are in ``allowed`` (value: required?)."""
     if not isinstance(d, dict):
         raise ctx.fail(fld, f"expected a table, got {type(d).__name__}")
-    unknown = sorted(set(d) - set(allowed))
+    unknown = sorted(set(d) - set(allowed), key=str)
     if unknown:
+        key = _key(unknown[0])
         raise ctx.fail(
-            f"{fld}.{unknown[0]}" if fld else unknown[0],
+            f"{fld}.{key}" if fld else key,
             f"unknown key; allowed keys: {', '.join(sorted(allowed))}",
         )
     for k, req in allowed.items():
@@ -77,8 +100,11 @@ def _real(
     ctx: _Ctx, v: Any, fld: str, lo: float = -math.inf, hi: float = math.inf, lo_open: bool = False
 ) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ctx.fail(fld, f"expected a number, got {type(v).__name__} {v!r}")
-    x = float(v)
+        raise ctx.fail(fld, f"expected a number, got {type(v).__name__} {_short(v)}")
+    try:
+        x = float(v)
+    except OverflowError:  # a TOML integer beyond float range
+        raise ctx.fail(fld, f"must be finite, got an integer of {len(str(v))} digits") from None
     if not math.isfinite(x):
         raise ctx.fail(fld, f"must be finite, got {x!r}")
     if x < lo or x > hi or (lo_open and x == lo):
@@ -90,30 +116,41 @@ def _real(
 
 def _int(ctx: _Ctx, v: Any, fld: str, lo: int, hi: int) -> int:
     if isinstance(v, bool) or not isinstance(v, int):
-        raise ctx.fail(fld, f"expected an integer, got {type(v).__name__} {v!r}")
+        raise ctx.fail(fld, f"expected an integer, got {type(v).__name__} {_short(v)}")
     if not lo <= v <= hi:
-        raise ctx.fail(fld, f"must satisfy {lo} <= value <= {hi}, got {v}")
+        raise ctx.fail(fld, f"must satisfy {lo} <= value <= {hi}, got {_short(v)}")
     return int(v)
 
 
 def _vec(ctx: _Ctx, v: Any, fld: str, n: int, **kw: Any) -> tuple[float, ...]:
     if not isinstance(v, list) or len(v) != n:
-        raise ctx.fail(fld, f"expected a list of {n} numbers, got {v!r}")
+        raise ctx.fail(fld, f"expected a list of {n} numbers, got {_short(v)}")
     return tuple(_real(ctx, x, f"{fld}[{i}]", **kw) for i, x in enumerate(v))
 
 
 def _str(ctx: _Ctx, v: Any, fld: str, choices: tuple[str, ...] | None = None) -> str:
     if not isinstance(v, str):
-        raise ctx.fail(fld, f"expected a string, got {type(v).__name__} {v!r}")
+        raise ctx.fail(fld, f"expected a string, got {type(v).__name__} {_short(v)}")
     if choices is not None and v not in choices:
-        raise ctx.fail(fld, f"must be one of {', '.join(choices)}; got {v!r}")
+        raise ctx.fail(fld, f"must be one of {', '.join(choices)}; got {_short(v)}")
     return v
+
+
+def _name(ctx: _Ctx, v: Any, fld: str) -> str:
+    s = _str(ctx, v, fld)
+    if not NAME_PATTERN.fullmatch(s):
+        raise ctx.fail(
+            fld,
+            "must be 1-64 characters of letters, digits, '.', '_' or '-', starting with a "
+            f"letter or digit; got {_short(s)}",
+        )
+    return s
 
 
 def _interval(ctx: _Ctx, v: Any, fld: str) -> tuple[float, float]:
     lo, hi = _vec(ctx, v, fld, 2, lo=-MAX_COORD, hi=MAX_COORD)
     if not lo <= hi:
-        raise ctx.fail(fld, f"expected [lower, upper] with lower <= upper, got {v!r}")
+        raise ctx.fail(fld, f"expected [lower, upper] with lower <= upper, got {_short(v)}")
     return (lo, hi)
 
 
@@ -136,7 +173,7 @@ def _pose(ctx: _Ctx, d: Any, fld: str, extra: dict[str, bool] | None = None) -> 
     if has_q and has_aa:
         raise ctx.fail(fld, "give either quaternion or axis with angle/angle_deg, not both")
     if has_q:
-        q = np.array(_vec(ctx, d["quaternion"], f"{fld}.quaternion", 4))
+        q = np.array(_vec(ctx, d["quaternion"], f"{fld}.quaternion", 4, lo=-2.0, hi=2.0))
         n = float(np.linalg.norm(q))
         if abs(n - 1.0) > 1e-6:
             raise ctx.fail(
@@ -179,12 +216,66 @@ def _shape(ctx: _Ctx, d: dict[str, Any], fld: str, kinds: tuple[str, ...]) -> Sh
             ctx, d["half_lengths"], f"{fld}.half_lengths", 3, lo=0.0, hi=MAX_COORD, lo_open=True
         )
     if kind in ("sphere", "ellipsoid"):
-        if "p" in d and float(d["p"]) != 2.0:
+        if "p" in d and _real(ctx, d["p"], f"{fld}.p") != 2.0:
             raise ctx.fail(f"{fld}.p", f"a {kind} is the Lp body with p = 2; omit p")
+        if "model" in d:
+            _str(ctx, d["model"], f"{fld}.model", MODELS)  # exact shapes: either is the same
         return ShapeSpec(kind, hl, 2.0, "lp")  # type: ignore[arg-type]
     p = _real(ctx, d.get("p", 200.0), f"{fld}.p", 1.0, MAX_P)
     model = _str(ctx, d.get("model", "lp"), f"{fld}.model", MODELS)
     return ShapeSpec(kind, hl, p, model)  # type: ignore[arg-type]
+
+
+#: PlannerSpec fields that parse_scenario validates with field-specific ranges.
+_PLANNER_PARSED = frozenset(
+    {
+        "collocation",
+        "degree",
+        "control_points",
+        "p_schedule",
+        "constraint_form",
+        "dense_samples",
+        "max_iterations",
+        "time_limit",
+        "tolerance",
+    }
+)
+
+
+def _generic_fields(
+    ctx: _Ctx, d: dict[str, Any], default: Any, parsed: frozenset[str], table: str
+) -> dict[str, Any]:
+    """Validate the fields of ``default``'s dataclass that have no dedicated parser.
+
+    A field added to the dataclass (e.g. a new PlannerSpec option) is accepted from
+    the file only with the type of its default value (bool, int, finite float,
+    string, or list of finite numbers), never ignored silently. Give it a
+    dedicated parser with a range when one is known.
+    """
+    out: dict[str, Any] = {}
+    for f in default.__dataclass_fields__:
+        if f in parsed or f not in d:
+            continue
+        v, dv, fld = d[f], getattr(default, f), f"{table}.{f}"
+        if isinstance(dv, bool):
+            if not isinstance(v, bool):
+                raise ctx.fail(fld, f"expected true or false, got {_short(v)}")
+            out[f] = v
+        elif isinstance(dv, int):
+            out[f] = _int(ctx, v, fld, -1_000_000, 1_000_000)
+        elif isinstance(dv, float):
+            out[f] = _real(ctx, v, fld, -MAX_COORD, MAX_COORD)
+        elif isinstance(dv, str):
+            out[f] = _str(ctx, v, fld)
+        elif isinstance(dv, tuple):
+            if not isinstance(v, list) or len(v) > 1000:
+                raise ctx.fail(fld, f"expected a list of at most 1000 numbers, got {_short(v)}")
+            out[f] = tuple(
+                _real(ctx, x, f"{fld}[{i}]", -MAX_COORD, MAX_COORD) for i, x in enumerate(v)
+            )
+        else:  # pragma: no cover - a field type the loader does not know yet
+            raise ctx.fail(fld, "cannot be set from a scenario file")
+    return out
 
 
 def parse_scenario(data: dict[str, Any], source: str = "<dict>") -> Scenario:
@@ -206,8 +297,10 @@ def parse_scenario(data: dict[str, Any], source: str = "<dict>") -> Scenario:
             "planner": False,
         },
     )
-    name = _str(ctx, data["name"], "name")
+    name = _name(ctx, data["name"], "name")
     desc = _str(ctx, data.get("description", ""), "description")
+    if len(desc) > MAX_DESCRIPTION:
+        raise ctx.fail("description", f"at most {MAX_DESCRIPTION} characters, got {len(desc)}")
 
     rd = _table(
         ctx,
@@ -222,7 +315,14 @@ def parse_scenario(data: dict[str, Any], source: str = "<dict>") -> Scenario:
         },
     )
     rshape = _shape(ctx, rd, "robot", ROBOT_KINDS)
-    e0 = _vec(ctx, rd.get("velocity_direction", [1.0, 0.0, 0.0]), "robot.velocity_direction", 3)
+    e0 = _vec(
+        ctx,
+        rd.get("velocity_direction", [1.0, 0.0, 0.0]),
+        "robot.velocity_direction",
+        3,
+        lo=-2.0,
+        hi=2.0,
+    )
     if abs(float(np.linalg.norm(e0)) - 1.0) > 1e-9:
         raise ctx.fail("robot.velocity_direction", f"must be a unit vector, got {list(e0)}")
     if rshape.kind == "bent_cuboid":
@@ -258,7 +358,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<dict>") -> Scenario:
     for i, od in enumerate(obs_list):
         fld = f"obstacles[{i}]"
         _table(ctx, od, fld, {**_SHAPE_KEYS, **_POSE_KEYS, "name": False})
-        oname = _str(ctx, od.get("name", f"obstacle{i}"), f"{fld}.name")
+        oname = _name(ctx, od.get("name", f"obstacle{i}"), f"{fld}.name")
         if oname in names or oname == "robot":
             raise ctx.fail(f"{fld}.name", f"must be unique and not 'robot', got {oname!r}")
         names.add(oname)
@@ -279,11 +379,22 @@ def parse_scenario(data: dict[str, Any], source: str = "<dict>") -> Scenario:
             raise ctx.fail(f_, f"must contain 0 strictly inside, got [{lo}, {hi}]")
 
     cd = _table(
-        ctx, data.get("cost", {}), "cost", {"curvature_weight": False, "rotation_weight": False}
+        ctx, data.get("cost", {}), "cost", {f: False for f in CostSpec.__dataclass_fields__}
     )
     cost = CostSpec(
         _real(ctx, cd.get("curvature_weight", 0.0), "cost.curvature_weight", 0.0, 1e6),
         _real(ctx, cd.get("rotation_weight", 0.01), "cost.rotation_weight", 0.0, 1e6),
+        **{
+            f: _real(ctx, cd[f], f"cost.{f}", 0.0, 1e6)
+            for f in (
+                "translation_weight",
+                "time_weight",
+                "length_smoothing",
+                "curvature_smoothing",
+                "quaternion_weight",
+            )
+            if f in cd
+        },
     )
 
     default = PlannerSpec()
@@ -345,11 +456,26 @@ def parse_scenario(data: dict[str, Any], source: str = "<dict>") -> Scenario:
         tolerance=_real(
             ctx, pdd.get("tolerance", default.tolerance), "planner.tolerance", 1e-12, 1e-1
         ),
+        **_generic_fields(ctx, pdd, default, _PLANNER_PARSED, "planner"),
     )
     if planner.control_points <= planner.degree:
         raise ctx.fail(
             "planner.control_points",
             f"must exceed planner.degree = {planner.degree}, got {planner.control_points}",
+        )
+    n_obs = len(obstacles)
+    if planner.collocation * n_obs > MAX_COLLISION_PAIRS:
+        raise ctx.fail(
+            "planner.collocation",
+            f"collocation x obstacles = {planner.collocation} x {n_obs} exceeds "
+            f"{MAX_COLLISION_PAIRS} closest-point blocks; use fewer points or obstacles",
+        )
+    dense = planner.collocation * planner.dense_samples * n_obs
+    if dense > MAX_DENSE_CHECKS:
+        raise ctx.fail(
+            "planner.dense_samples",
+            f"collocation x dense_samples x obstacles = {dense} exceeds {MAX_DENSE_CHECKS} "
+            "clearance evaluations; lower dense_samples",
         )
     return Scenario(
         name=name,
@@ -379,9 +505,14 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         text = (resources.files("lpjax.scenarios") / f"{s}.toml").read_text()
         source = f"{s}.toml (built-in)"
     elif path.is_file():
-        if path.stat().st_size > 4 * 1024 * 1024:
-            raise ScenarioError(f"{s}: file larger than 4 MiB; not a scenario")
-        text = path.read_text()
+        try:
+            if path.stat().st_size > MAX_FILE_BYTES:
+                raise ScenarioError(f"{s}: file larger than 4 MiB; not a scenario")
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            raise ScenarioError(f"{s}: not a UTF-8 text file; a scenario is TOML text") from None
+        except OSError as e:
+            raise ScenarioError(f"{s}: cannot read: {e.strerror}") from None
         source = s
     else:
         raise ScenarioError(
@@ -390,6 +521,98 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         )
     try:
         data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"{source}: not valid TOML: {e}") from None
+    except ValueError as e:  # TOMLDecodeError, or e.g. an integer of > 4300 digits
+        raise ScenarioError(" ".join(f"{source}: not valid TOML: {e}".split())) from None
+    except RecursionError:  # arrays nested thousands deep
+        raise ScenarioError(f"{source}: not valid TOML: nesting too deep") from None
     return parse_scenario(data, source)
+
+
+_SAMPLED_JIT: Any = None
+
+
+def _sampled_min_level(
+    robot: Any, robot_pose: Any, obstacle: Any, obstacle_pose: Any, n: int
+) -> tuple[float, float]:
+    """Brute-force evidence of contact between two posed bodies.
+
+    Returns the minimum of the obstacle's body function over robot surface samples
+    and the robot's centre, and the minimum of the robot's body function over
+    obstacle surface samples and the obstacle's centre (DESIGN.md item 6: a body
+    swallowed whole has no surface point inside the other). A value <= 1 is a
+    certificate of contact; a value > 1 is evidence, not proof, of separation.
+    Compiled once per pair of shape types (sizes, p and poses are traced).
+    """
+    import jax
+
+    global _SAMPLED_JIT
+    if _SAMPLED_JIT is None:
+        _SAMPLED_JIT = jax.jit(_sampled_min_level_impl, static_argnums=4)
+    lo_obs, lo_rob = _SAMPLED_JIT(robot, robot_pose, obstacle, obstacle_pose, n)
+    return float(lo_obs), float(lo_rob)
+
+
+def _sampled_min_level_impl(robot: Any, robot_pose: Any, obstacle: Any, obstacle_pose: Any, n: int):
+    import jax.numpy as jnp
+
+    rpts = jnp.concatenate([robot.surface_points(n), jnp.zeros((1, 3))])
+    opts = jnp.concatenate([obstacle.surface_points(n), jnp.zeros((1, 3))])
+    in_obs = obstacle_pose.apply_inverse(robot_pose.apply(rpts))
+    in_rob = robot_pose.apply_inverse(obstacle_pose.apply(opts))
+    return jnp.min(obstacle.level(in_obs)), jnp.min(robot.level(in_rob))
+
+
+def check_start_goal(scenario: Scenario, samples: int = 16, exact: bool = True) -> None:
+    """Reject a scenario whose robot already touches an obstacle at the start or goal.
+
+    For the robot at the start pose (curvature ``curvature_start``) and at the goal
+    pose (``curvature_goal``), with the shape models of the file, each obstacle is
+    tested first by brute force (``6 * samples**2`` surface points of each body and
+    both centres: a sample inside the other body is a certificate of contact),
+    then, with ``exact``, by :func:`lpjax.clearance` (the minimum of the
+    obstacle's body function over the robot body; > 1 means no contact). Either
+    kind of evidence of contact rejects the scenario.
+
+    Args:
+        scenario: a parsed scenario.
+        samples: surface grid size per face for the brute-force test.
+        exact: also run :func:`lpjax.clearance` (compiled on first use: seconds).
+            Shapes with p < 2, which clearance does not support, get the
+            brute-force test only.
+
+    Raises:
+        ScenarioError: one line naming the scenario file, ``start`` or ``goal``, the
+            obstacle and the clearance found.
+    """
+    _clearance = None
+    if exact:
+        try:
+            from ..collision.clearance import clearance as _clearance
+        except ImportError:  # the collision layer is optional for this check
+            _clearance = None
+    obstacles = scenario.build_obstacles()
+    for which, pose_spec, kappa in (
+        ("start", scenario.start, scenario.robot.curvature_start),
+        ("goal", scenario.goal, scenario.robot.curvature_goal),
+    ):
+        robot = scenario.build_robot(curvature=kappa)
+        rpose = pose_spec.build()
+
+        def reject(name: str, value: float, which: str = which) -> ScenarioError:
+            return ScenarioError(
+                f"{scenario.source}: {which}: the robot at the {which} pose touches "
+                f"obstacle {name!r} (clearance {value:.4g}; must be > 1); "
+                f"move {which}.position or the obstacle"
+            )
+
+        for spec, (shape, opose) in zip(scenario.obstacles, obstacles, strict=True):
+            lo_obs, lo_rob = _sampled_min_level(robot, rpose, shape, opose, samples)
+            if min(lo_obs, lo_rob) <= 1.0:
+                raise reject(spec.name, lo_obs)
+            if _clearance is None or min(float(robot.p), float(shape.p)) < 2.0:
+                continue
+            c = _clearance(robot, rpose, shape, opose)
+            value = float(np.asarray(c.value))
+            # value is the body function at an actual robot point, converged or not
+            if value <= 1.0:
+                raise reject(spec.name, value)

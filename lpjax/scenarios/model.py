@@ -108,25 +108,53 @@ class BoundsSpec:
 class CostSpec:
     """Cost = path length of the centre + curvature_weight * int |kappa| dt
     + rotation_weight * int |omega_tau|^2 dtau (the well-posedness regulariser,
-    DESIGN.md item 9; reported separately from the path length)."""
+    DESIGN.md item 9; reported separately from the path length)
+    + translation_weight * int |p'/L_ref|^2 dtau (spreads the motion evenly over
+    tau, so that the collocation nodes cover translation as well as rotation; with
+    the rotation term it makes the tau-parametrisation unique)
+    + time_weight * T_f.
+
+    ``length_smoothing`` (relative to the start-goal distance) and
+    ``curvature_smoothing`` smooth |p'| and |kappa| as sqrt(x^2 + eps^2);
+    ``quaternion_weight`` weighs the gauge penalty int (|q|^2 - 1)^2 dtau of the
+    unnormalised quaternion spline (:mod:`lpjax.trajectory.transcription`).
+    """
 
     curvature_weight: float = 0.0
     rotation_weight: float = 0.01
+    translation_weight: float = 0.1
+    time_weight: float = 0.0
+    length_smoothing: float = 0.01
+    curvature_smoothing: float = 0.01
+    quaternion_weight: float = 1.0
 
 
 @dataclass(frozen=True)
 class PlannerSpec:
-    """Transcription and solver settings (defaults chosen by the planner)."""
+    """Transcription and solver settings (defaults chosen by the planner).
+
+    ``control_points`` per spline should be about ``collocation`` (each collocation
+    node adds two lateral-velocity equations; far fewer control points over-determine
+    the kinematics). ``safety_margin`` is the initial margin on the obstacle norm at
+    the nodes, ``max_refinements`` the number of re-solves with tightened margins after
+    a failed dense check, ``penalty_steps`` the Adam steps of the initial penalty phase,
+    ``proximal_weight`` the weight of the proximal term on the auxiliary closest points
+    (re-centred at every continuation stage; see :mod:`lpjax.planner`).
+    """
 
     collocation: int = 40
     degree: int = 3
-    control_points: int = 12
-    p_schedule: tuple[float, ...] = (4.0, 6.0, 10.0, 14.0, 20.0)
+    control_points: int = 40
+    p_schedule: tuple[float, ...] = (4.0, 6.0, 9.0, 13.5, 20.0)
     constraint_form: str = "multiplier"
     dense_samples: int = 10
     max_iterations: int = 200
     time_limit: float = 600.0
     tolerance: float = 1e-6
+    safety_margin: float = 0.0
+    max_refinements: int = 4
+    penalty_steps: int = 250
+    proximal_weight: float = 1.0
 
 
 @dataclass(frozen=True)

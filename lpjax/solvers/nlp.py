@@ -151,8 +151,12 @@ class KKTResiduals:
         """All three residuals within tolerance (and all finite)."""
         cv = tol if constr_viol_tol is None else constr_viol_tol
         vals = (self.inf_pr, self.inf_du, self.compl)
-        return bool(np.all(np.isfinite(vals)) and self.inf_pr <= cv and self.inf_du <= tol
-                    and self.compl <= tol)
+        return bool(
+            np.all(np.isfinite(vals))
+            and self.inf_pr <= cv
+            and self.inf_du <= tol
+            and self.compl <= tol
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -406,15 +410,33 @@ def _as_float_params(params: Any) -> Any:
     """Normalise pytree leaves (Python scalars -> strong float64/int64 arrays).
 
     Keeps the abstract signature stable across calls so that jit does not retrace when
-    a user passes ``0.5`` once and ``np.float64(0.7)`` the next time.
+    a user passes ``0.5`` once, ``np.float64(0.7)`` or ``jnp.asarray(0.9)`` (weakly
+    typed) the next time: all become strong 0-d float64 arrays.
     """
 
     def conv(a: Any) -> Any:
         if isinstance(a, jax.Array):
-            return a
+            # a weakly typed array (e.g. jnp.asarray(0.5)) has a different abstract value
+            # from a strong one of the same dtype: make it strong
+            return jnp.asarray(a, dtype=a.dtype) if getattr(a, "weak_type", False) else a
         return np.asarray(a)
 
     return jax.tree_util.tree_map(conv, params)
+
+
+def _sample_points(
+    n: int, x_ref: Any, lo: np.ndarray, hi: np.ndarray, n_points: int, seed: int
+) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    xr = np.zeros(n) if x_ref is None else np.asarray(x_ref, dtype=np.float64).reshape(n)
+    xr = np.clip(np.where(np.isfinite(xr), xr, 0.0), lo, hi)
+    points = [xr]
+    box = np.isfinite(lo) & np.isfinite(hi)
+    for _ in range(n_points):
+        xp = xr + 0.1 * (1.0 + np.abs(xr)) * rng.standard_normal(n)
+        xp[box] = rng.uniform(lo[box], hi[box])
+        points.append(np.clip(xp, lo, hi))
+    return points
 
 
 def detect_sparsity(
@@ -428,55 +450,457 @@ def detect_sparsity(
     seed: int = 0,
     kind: str = "jacobian",
 ) -> sp.csc_matrix:
-    """Heuristic sparsity detection from dense derivatives at random points.
+    """Heuristic sparsity detection from dense derivatives at sample points.
 
-    For ``kind="jacobian"`` ``fun(x, params) -> (m,)`` and the result is the union of
-    the non-zeros of ``jax.jacfwd(fun)`` at ``x_ref`` and at ``n_points`` random points
-    ``x_ref + 0.1 (1 + |x_ref|) N(0, 1)`` clipped into ``[lb, ub]`` (uniform in the box
-    when both bounds are finite and close). For ``kind="hessian"``, ``fun(x, w, params)``
-    must be a scalar (e.g. a Lagrangian with weights ``w``): random weights are drawn
-    per point and the pattern of ``jax.hessian`` (symmetrised, diagonal added) is
-    returned. NaN/inf entries count as non-zero. This is a heuristic: an entry that
-    vanishes at every sample point is missed.
+    The samples are ``x_ref`` and ``n_points`` random points
+    ``x_ref + 0.1 (1 + |x_ref|) N(0, 1)`` (uniform in ``[lb, ub]`` for variables with both
+    bounds finite), clipped into the bounds. The union of the non-zeros of the dense
+    derivative over the samples is returned; NaN/inf entries count as non-zero.
+    **Heuristic**: an entry that vanishes at every sample (but not structurally) is
+    missed, which would make the compressed derivative wrong; give the pattern
+    explicitly when in doubt.
 
     Args:
-        fun: the function (see above).
+        fun: ``fun(x, params)``; returns ``(m,)`` for ``kind="jacobian"`` (pattern of
+            ``jax.jacfwd(fun)``) or a scalar for ``kind="hessian"`` (symmetrised pattern
+            of ``jax.hessian(fun)``, diagonal always included).
         n: number of variables.
         params: parameter pytree passed through.
-        x_ref: reference point (default: zeros, projected into the bounds).
-        lb, ub: optional bounds used to keep the samples inside the domain.
-        n_points: number of random samples in addition to ``x_ref``.
-        seed: numpy random seed (the detection is deterministic for a given seed).
+        x_ref: reference point (default zeros).
+        lb, ub: optional bounds keeping the samples in the domain.
+        n_points: number of random samples besides ``x_ref``.
+        seed: random seed (the detection is deterministic for a given seed).
         kind: ``"jacobian"`` or ``"hessian"``.
 
     Returns:
-        Boolean CSC pattern, shape ``(m, n)`` or ``(n, n)``.
+        Boolean CSC pattern of shape ``(m, n)`` (Jacobian) or ``(n, n)`` (Hessian).
     """
-    rng = np.random.default_rng(seed)
     lo = _bounds(lb, n, -np.inf, "lb")
     hi = _bounds(ub, n, np.inf, "ub")
-    xr = np.zeros(n) if x_ref is None else np.asarray(x_ref, dtype=np.float64).reshape(n)
-    xr = np.clip(xr, lo, hi)
-    points = [xr]
-    for _ in range(n_points):
-        xp = xr + 0.1 * (1.0 + np.abs(xr)) * rng.standard_normal(n)
-        box = np.isfinite(lo) & np.isfinite(hi)
-        xp[box] = rng.uniform(lo[box], hi[box])
-        points.append(np.clip(xp, lo, hi))
+    points = _sample_points(n, x_ref, lo, hi, n_points, seed)
     params = _as_float_params(params)
     if kind == "jacobian":
-        jf = jax.jit(jax.jacfwd(fun))
-        mats = [np.asarray(jf(jnp.asarray(p), params)) for p in points]
-        acc = np.zeros(mats[0].shape, dtype=bool)
-        for m in mats:
-            acc |= (m != 0) | ~np.isfinite(m)
-        return sp.csc_matrix(acc)
+        d = jax.jit(jax.jacfwd(fun))
+    elif kind == "hessian":
+        d = jax.jit(jax.hessian(fun))
+    else:
+        raise ValueError(f"kind must be 'jacobian' or 'hessian', got {kind!r}")
+    acc = None
+    for p in points:
+        m = np.asarray(d(jnp.asarray(p), params))
+        nz = (m != 0) | ~np.isfinite(m)
+        acc = nz if acc is None else acc | nz
+    assert acc is not None
     if kind == "hessian":
-        hf = jax.jit(jax.hessian(fun, argnums=0))
-        acc = np.eye(n, dtype=bool)
-        for p in points:
-            w = None
-            h = np.asarray(hf(jnp.asarray(p), w, params)) if False else None  # placeholder
-            del h, w
-        raise AssertionError("unreachable")  # replaced below
-    raise ValueError(f"kind must be 'jacobian' or 'hessian', got {kind!r}")
+        acc = acc | acc.T | np.eye(n, dtype=bool)
+    return sp.csc_matrix(acc)
+
+
+def _csc_coords(pattern: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
+    rows = pattern.indices.astype(np.int64)
+    cols = np.repeat(np.arange(pattern.shape[1], dtype=np.int64), np.diff(pattern.indptr))
+    return rows, cols
+
+
+@dataclasses.dataclass(frozen=True)
+class _JacPlan:
+    """How to evaluate one compressed Jacobian: mode, seeds and gather indices."""
+
+    pattern: sp.csc_matrix
+    mode: str  # "fwd" (J @ S via jvp) or "rev" (S^T J via vjp) or "empty"
+    seeds: np.ndarray  # (n, p) for fwd, (p, m) for rev
+    gather: np.ndarray  # flat indices into the compressed matrix, CSC order
+
+    @property
+    def n_seeds(self) -> int:
+        return 0 if self.mode == "empty" else int(self.seeds.shape[1 if self.mode == "fwd" else 0])
+
+
+def _jac_plan(pattern: sp.csc_matrix) -> _JacPlan:
+    m, n = pattern.shape
+    if m == 0 or pattern.nnz == 0:
+        return _JacPlan(pattern, "empty", np.zeros((n, 0)), np.zeros(0, dtype=np.int64))
+    rows, cols = _csc_coords(pattern)
+    col_c = _greedy_colouring(pattern)
+    row_c = _greedy_colouring(sp.csc_matrix(pattern.T))
+    p_f, p_r = int(col_c.max()) + 1, int(row_c.max()) + 1
+    if p_f <= p_r:
+        return _JacPlan(pattern, "fwd", _seed_matrix(col_c), rows * p_f + col_c[cols])
+    return _JacPlan(pattern, "rev", _seed_matrix(row_c).T, row_c[rows] * n + cols)
+
+
+def _compressed_jacobian(fun: Callable[[Any], Any], x: Any, plan: _JacPlan) -> tuple[Any, Any]:
+    """(fun(x), CSC data of its Jacobian) from ``plan.n_seeds`` directional derivatives."""
+    if plan.mode == "fwd":
+        y, jvp = jax.linearize(fun, x)
+        b = jax.vmap(jvp, in_axes=1, out_axes=1)(jnp.asarray(plan.seeds))
+        return y, b.reshape(-1)[plan.gather]
+    if plan.mode == "rev":
+        y, vjp = jax.vjp(fun, x)
+        w = jax.vmap(lambda s: vjp(s)[0])(jnp.asarray(plan.seeds))
+        return y, w.reshape(-1)[plan.gather]
+    return fun(x), jnp.zeros((0,), dtype=x.dtype)
+
+
+def _params_key(params: Any) -> Any:
+    return jax.tree_util.tree_structure(params)
+
+
+class CompiledNLP:
+    r"""Jit-compiled derivative pipeline of an :class:`NLP` (create with :func:`compile_nlp`).
+
+    All methods take float64 numpy inputs and return numpy / scipy.sparse outputs.
+    The underlying jitted functions take ``params`` as a traced argument, so calling
+    with new parameter *values* never recompiles (see ``trace_counts``).
+
+    Attributes:
+        nlp: the source problem.
+        n, m_eq, m_in: sizes.
+        lb, ub: bounds (float64 arrays).
+        jac_eq_pattern, jac_in_pattern: boolean CSC patterns ``(m, n)``.
+        hess_pattern: boolean CSC pattern of the *upper triangle* (diagonal included)
+            of the Lagrangian Hessian.
+        n_seeds: number of directional derivatives per evaluation, by name
+            (``jac_eq``, ``jac_in``, ``hess``) — the compression achieved.
+        jac_modes: ``"fwd"``/``"rev"``/``"empty"`` per Jacobian.
+        compile_seconds: first-call times (trace + XLA compile + one run) of each
+            jitted function, plus ``"sparsity_detection"`` and ``"total"``.
+        trace_counts: how many times each jitted function was traced (a Python
+            side effect inside the traced body): constant after warm-up unless shapes,
+            dtypes or the params structure change.
+    """
+
+    def __init__(
+        self, nlp: NLP, params: Any = (), x_ref: Any = None, *, n_points: int = 3, seed: int = 0
+    ) -> None:
+        t_start = time.perf_counter()
+        self.nlp = nlp
+        n = self.n = nlp.n
+        self.lb = np.asarray(nlp.lb, dtype=np.float64)
+        self.ub = np.asarray(nlp.ub, dtype=np.float64)
+        params = _as_float_params(params)
+        xs = _sample_points(n, x_ref, self.lb, self.ub, 0, seed)[0]
+        self.x_ref = xs
+        f = nlp.f
+        zeros = lambda x, p: jnp.zeros((0,), dtype=jnp.float64)
+        ceq = nlp.c_eq if nlp.c_eq is not None else zeros
+        cin = nlp.c_in if nlp.c_in is not None else zeros
+        self._f, self._ceq, self._cin = f, ceq, cin
+
+        spec = jax.ShapeDtypeStruct((n,), jnp.float64)
+        fs = jax.eval_shape(f, spec, params)
+        if getattr(fs, "shape", None) != ():
+            raise ValueError(f"f(x, params) must return a scalar, got shape {fs.shape}")
+        shapes = []
+        for nm, c in (("c_eq", ceq), ("c_in", cin)):
+            s = jax.eval_shape(c, spec, params)
+            if len(s.shape) != 1:
+                raise ValueError(f"{nm}(x, params) must return a 1-D array, got {s.shape}")
+            shapes.append(int(s.shape[0]))
+        self.m_eq, self.m_in = shapes
+
+        # ---- sparsity patterns (given or detected) ----
+        t0 = time.perf_counter()
+        pats = []
+        for nm, c, m, given in (
+            ("jac_sparsity_eq", ceq, self.m_eq, nlp.jac_sparsity_eq),
+            ("jac_sparsity_in", cin, self.m_in, nlp.jac_sparsity_in),
+        ):
+            pat = _pattern(given, (m, n), nm)
+            if pat is None:
+                if m == 0:
+                    pat = sp.csc_matrix((0, n), dtype=bool)
+                else:
+                    pat = detect_sparsity(
+                        lambda x, p, c=c: jnp.asarray(c(x, p), dtype=jnp.float64),
+                        n,
+                        params,
+                        xs,
+                        self.lb,
+                        self.ub,
+                        n_points,
+                        seed,
+                    )
+            pats.append(_pattern(pat, (m, n), nm))
+        self.jac_eq_pattern, self.jac_in_pattern = pats
+
+        hpat = _pattern(nlp.hess_sparsity, (n, n), "hess_sparsity")
+        if hpat is None:
+            rng = np.random.default_rng(seed + 1)
+            w = (rng.standard_normal(self.m_eq), rng.standard_normal(self.m_in))
+
+            def lag_w(x: Any, pw: Any) -> Any:
+                p, (we, wi) = pw
+                return f(x, p) + jnp.dot(we, ceq(x, p)) + jnp.dot(wi, cin(x, p))
+
+            hpat = detect_sparsity(
+                lag_w, n, (params, w), xs, self.lb, self.ub, n_points, seed, kind="hessian"
+            )
+        full = (hpat + hpat.T + sp.identity(n, format="csc", dtype=bool)).astype(bool)
+        full = _pattern(full, (n, n), "hess_sparsity")
+        assert full is not None
+        t_detect = time.perf_counter() - t0
+
+        # ---- colouring ----
+        self._jplan_eq = _jac_plan(self.jac_eq_pattern)
+        self._jplan_in = _jac_plan(self.jac_in_pattern)
+        colours, dense = _hessian_colouring(full)
+        upper = sp.csc_matrix(sp.triu(full, format="csc"))
+        upper.sort_indices()
+        self.hess_pattern = upper
+        ri, cj = _csc_coords(upper)
+        direct = dense[cj] | ~dense[ri]
+        src_row = np.where(direct, ri, cj)
+        src_col = np.where(direct, colours[cj], colours[ri])
+        hp = int(colours.max()) + 1
+        self._hess_seeds = _seed_matrix(colours)
+        self._hess_gather = src_row * hp + src_col
+        self.n_seeds = {
+            "jac_eq": self._jplan_eq.n_seeds,
+            "jac_in": self._jplan_in.n_seeds,
+            "hess": hp,
+        }
+        self.jac_modes = {"jac_eq": self._jplan_eq.mode, "jac_in": self._jplan_in.mode}
+        # index of each diagonal entry in the upper-triangle data (for shifts)
+        diag_mask = ri == cj
+        self.hess_diag_index = np.flatnonzero(diag_mask)[np.argsort(ri[diag_mask])]
+
+        # ---- jitted functions ----
+        self.trace_counts: dict[str, int] = {"fc": 0, "derivs": 0, "hess": 0}
+        counts = self.trace_counts
+        jeq, jin = self._jplan_eq, self._jplan_in
+        hseeds, hgather = self._hess_seeds, self._hess_gather
+
+        def fc(x: Any, p: Any) -> Any:
+            counts["fc"] += 1
+            return (
+                jnp.asarray(f(x, p), dtype=jnp.float64),
+                jnp.asarray(ceq(x, p), dtype=jnp.float64),
+                jnp.asarray(cin(x, p), dtype=jnp.float64),
+            )
+
+        def derivs(x: Any, p: Any) -> Any:
+            counts["derivs"] += 1
+            fv, g = jax.value_and_grad(lambda x: jnp.asarray(f(x, p), dtype=jnp.float64))(x)
+            ce, je = _compressed_jacobian(lambda x: jnp.asarray(ceq(x, p), jnp.float64), x, jeq)
+            ci, ji = _compressed_jacobian(lambda x: jnp.asarray(cin(x, p), jnp.float64), x, jin)
+            return fv, g, ce, ci, je, ji
+
+        def lagrangian(x: Any, ye: Any, yi: Any, sigma: Any, p: Any) -> Any:
+            return sigma * f(x, p) - jnp.dot(ye, ceq(x, p)) - jnp.dot(yi, cin(x, p))
+
+        def hess(x: Any, ye: Any, yi: Any, sigma: Any, p: Any) -> Any:
+            counts["hess"] += 1
+            grad_l = lambda x: jax.grad(lagrangian)(x, ye, yi, sigma, p)
+            _, hvp = jax.linearize(grad_l, x)
+            b = jax.vmap(hvp, in_axes=1, out_axes=1)(jnp.asarray(hseeds))
+            return b.reshape(-1)[hgather]
+
+        self._fc = jax.jit(fc)
+        self._derivs = jax.jit(derivs)
+        self._hess = jax.jit(hess)
+        self._lagrangian = lagrangian
+
+        # ---- warm-up (compile) ----
+        self.compile_seconds: dict[str, float] = {"sparsity_detection": t_detect}
+        ye0, yi0 = np.zeros(self.m_eq), np.zeros(self.m_in)
+        for name, call in (
+            ("fc", lambda: self._fc(xs, params)),
+            ("derivs", lambda: self._derivs(xs, params)),
+            ("hess", lambda: self._hess(xs, ye0, yi0, np.asarray(1.0), params)),
+        ):
+            t0 = time.perf_counter()
+            jax.block_until_ready(call())
+            self.compile_seconds[name] = time.perf_counter() - t0
+        self.compile_seconds["total"] = time.perf_counter() - t_start
+        self._params_structure = _params_key(params)
+
+    # ------------------------------------------------------------------ raw evaluation
+    def eval_fc(self, x: np.ndarray, params: Any = ()) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(f, c_eq, c_in)`` at ``x`` (one jitted call)."""
+        fv, ce, ci = self._fc(np.asarray(x, dtype=np.float64), _as_float_params(params))
+        return float(fv), np.asarray(ce), np.asarray(ci)
+
+    def eval_derivs(self, x: np.ndarray, params: Any = ()) -> tuple[Any, ...]:
+        """``(f, grad f, c_eq, c_in, J_eq data, J_in data)``; data in the CSC pattern order."""
+        out = self._derivs(np.asarray(x, dtype=np.float64), _as_float_params(params))
+        fv, g, ce, ci, je, ji = (np.asarray(o) for o in out)
+        return float(fv), g, ce, ci, je, ji
+
+    def eval_hess_upper(
+        self,
+        x: np.ndarray,
+        y_eq: np.ndarray,
+        y_in: np.ndarray,
+        params: Any = (),
+        obj_factor: float = 1.0,
+    ) -> np.ndarray:
+        """Data of the upper triangle of the Lagrangian Hessian (``hess_pattern`` order)."""
+        out = self._hess(
+            np.asarray(x, dtype=np.float64),
+            np.asarray(y_eq, dtype=np.float64).reshape(self.m_eq),
+            np.asarray(y_in, dtype=np.float64).reshape(self.m_in),
+            np.asarray(obj_factor, dtype=np.float64),
+            _as_float_params(params),
+        )
+        return np.asarray(out)
+
+    # ------------------------------------------------------------------ public API
+    @staticmethod
+    def with_data(pattern: sp.csc_matrix, data: np.ndarray) -> sp.csc_matrix:
+        """A float CSC matrix with ``pattern``'s structure and the given data."""
+        return sp.csc_matrix(
+            (np.asarray(data, dtype=np.float64), pattern.indices, pattern.indptr),
+            shape=pattern.shape,
+        )
+
+    def objective(self, x: np.ndarray, params: Any = ()) -> float:
+        """:math:`f(x)`."""
+        return self.eval_fc(x, params)[0]
+
+    def gradient(self, x: np.ndarray, params: Any = ()) -> np.ndarray:
+        r""":math:`\nabla f(x)`, shape ``(n,)``."""
+        return self.eval_derivs(x, params)[1]
+
+    def constraints(self, x: np.ndarray, params: Any = ()) -> tuple[np.ndarray, np.ndarray]:
+        """``(c_eq(x), c_in(x))``."""
+        _, ce, ci = self.eval_fc(x, params)
+        return ce, ci
+
+    def jacobians(self, x: np.ndarray, params: Any = ()) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+        """``(J_eq, J_in)`` as scipy CSC matrices, from the compressed evaluation."""
+        *_, je, ji = self.eval_derivs(x, params)
+        return self.with_data(self.jac_eq_pattern, je), self.with_data(self.jac_in_pattern, ji)
+
+    def hess_lag(
+        self,
+        x: np.ndarray,
+        y_eq: np.ndarray,
+        y_in: np.ndarray,
+        params: Any = (),
+        obj_factor: float = 1.0,
+        triangle: str = "full",
+    ) -> sp.csc_matrix:
+        r"""Exact :math:`\sigma\nabla^2 f - \sum y_E \nabla^2 c_E - \sum y_I \nabla^2 c_I` (CSC).
+
+        Args:
+            x: point.
+            y_eq, y_in: multipliers (module sign convention).
+            params: parameter pytree.
+            obj_factor: :math:`\sigma`.
+            triangle: ``"full"`` (symmetric matrix) or ``"upper"`` (upper triangle with
+                diagonal, the layout OSQP and IPOPT take).
+        """
+        u = self.with_data(
+            self.hess_pattern, self.eval_hess_upper(x, y_eq, y_in, params, obj_factor)
+        )
+        if triangle == "upper":
+            return u
+        if triangle != "full":
+            raise ValueError("triangle must be 'full' or 'upper'")
+        return sp.csc_matrix(u + sp.triu(u, k=1, format="csc").T)
+
+    def lagrangian_gradient(
+        self, x: np.ndarray, y_eq: np.ndarray, y_in: np.ndarray, params: Any = ()
+    ) -> np.ndarray:
+        r""":math:`\nabla f - J_E^\top y_E - J_I^\top y_I` (bound terms excluded)."""
+        je, ji = self.jacobians(x, params)
+        return self.gradient(x, params) - je.T @ y_eq - ji.T @ y_in
+
+
+_CACHE: weakref.WeakKeyDictionary[NLP, CompiledNLP] = weakref.WeakKeyDictionary()
+
+
+def compile_nlp(
+    nlp: NLP,
+    params: Any = (),
+    x0: Any = None,
+    *,
+    n_points: int = 3,
+    seed: int = 0,
+    cache: bool = True,
+) -> CompiledNLP:
+    """Detect/validate sparsity, colour, jit-compile and warm up the derivative pipeline.
+
+    Args:
+        nlp: the problem.
+        params: an example parameter pytree (values used for sparsity detection and the
+            warm-up call; later calls may pass other values of the same structure).
+        x0: reference point for detection and warm-up (default zeros, projected into the
+            bounds).
+        n_points: random samples for sparsity detection (in addition to ``x0``).
+        seed: random seed for detection.
+        cache: reuse a previous compilation of the same ``nlp`` object (keyed on
+            identity; the first compilation's patterns are kept).
+
+    Returns:
+        :class:`CompiledNLP`; ``compile_seconds`` holds the first-call timings.
+    """
+    if cache and nlp in _CACHE:
+        return _CACHE[nlp]
+    c = CompiledNLP(nlp, params, x0, n_points=n_points, seed=seed)
+    if cache:
+        _CACHE[nlp] = c
+    return c
+
+
+# ----------------------------------------------------------------------------------------
+# KKT residuals
+# ----------------------------------------------------------------------------------------
+
+
+def kkt_residuals(
+    x: np.ndarray,
+    grad: np.ndarray,
+    jac_eq: sp.spmatrix,
+    jac_in: sp.spmatrix,
+    c_eq: np.ndarray,
+    c_in: np.ndarray,
+    y_eq: np.ndarray,
+    y_in: np.ndarray,
+    z: np.ndarray,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    s_max: float = 100.0,
+) -> KKTResiduals:
+    r"""Scaled KKT residuals (see :class:`KKTResiduals`) with signed bound multiplier ``z``.
+
+    ``z = z_l - z_u``; the split uses the sign (:math:`z_l = z^+`, :math:`z_u = z^-`).
+    """
+    n = x.size
+    m_e, m_i = c_eq.size, c_in.size
+    zl = np.maximum(z, 0.0)
+    zu = np.maximum(-z, 0.0)
+    r = grad - jac_eq.T @ y_eq - jac_in.T @ y_in - z
+    stat = float(np.max(np.abs(r))) if n else 0.0
+    ysum = float(np.sum(np.abs(y_eq)) + np.sum(np.abs(y_in)) + np.sum(np.abs(z)))
+    s_d = max(s_max, ysum / max(1, m_e + m_i + n)) / s_max
+    sign = float(np.max(np.maximum(-y_in, 0.0))) if m_i else 0.0
+    inf_du = max(stat, sign) / s_d
+    parts = [0.0]
+    if m_e:
+        parts.append(float(np.max(np.abs(c_eq))))
+    if m_i:
+        parts.append(float(np.max(np.maximum(-c_in, 0.0))))
+    parts.append(float(np.max(np.maximum(lb - x, 0.0))))
+    parts.append(float(np.max(np.maximum(x - ub, 0.0))))
+    inf_pr = max(parts)
+    with np.errstate(invalid="ignore"):
+        comp = [0.0]
+        if m_i:
+            comp.append(float(np.max(np.abs(y_in) * np.maximum(c_in, 0.0))))
+        comp.append(float(np.max(np.where(zl > 0, zl * np.maximum(x - lb, 0.0), 0.0))))
+        comp.append(float(np.max(np.where(zu > 0, zu * np.maximum(ub - x, 0.0), 0.0))))
+    ysum_c = float(np.sum(np.abs(y_in)) + np.sum(np.abs(z)))
+    s_c = max(s_max, ysum_c / max(1, m_i + n)) / s_max
+    compl = max(comp) / s_c
+    if not np.all(np.isfinite(r)):
+        inf_du = stat = float("nan")
+    return KKTResiduals(
+        inf_pr=float(inf_pr),
+        inf_du=float(inf_du),
+        compl=float(compl),
+        stationarity=float(stat),
+        s_d=float(s_d),
+        s_c=float(s_c),
+    )

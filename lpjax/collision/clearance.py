@@ -1,0 +1,369 @@
+r"""Batch clearance: the minimum of the obstacle's body function over the robot.
+
+.. math::
+
+    \text{value} = \min_{v \in \mathcal{B}_r} N_o\big(g_o^{-1}(g_r(v))\big)
+
+over the robot's **solid** body ``B_r`` (a :class:`~lpjax.Cuboid` or a
+:class:`~lpjax.BentCuboid`), with ``N_o`` the obstacle's Lp norm in its own frame
+(paper eqns two_stage_opt / two_stage_inequality). ``value > 1`` means the two
+Lp bodies do not touch; ``value = 1`` touching; ``< 1`` overlap, with ``value = 0``
+exactly when the obstacle's centre lies in the robot.
+
+What is returned, case by case (DESIGN.md item 6, containment):
+
+* **obstacle centre inside the robot** (``F_r(c_o) <= 1``): the minimum is 0,
+  attained at ``c_o`` itself. ``value = 0``, ``point = c_o`` (robot frame),
+  ``multiplier = 0``, ``converged = True``, ``iterations = 0``.
+* **otherwise** the minimum lies on the robot surface (N_o is convex, so an
+  interior local minimum of N_o would be its global one, the obstacle centre).
+  The surface problem is solved by the Newton method of
+  :mod:`lpjax.collision._solver`; ``value`` is N_o at the returned surface
+  point, ``point`` that point, ``multiplier`` the lambda of the multiplier form
+  (``n + lambda grad F = 0``, :func:`~lpjax.collision.multiplier_residuals`).
+* **guard**: the robot's centre (the origin of its frame) is a body point, so
+  the minimum is at most ``N_o(robot centre)``. If the surface solve returned
+  more than that (it did not converge), ``value = N_o(robot centre)``,
+  ``point = 0``, ``multiplier = 0`` and ``converged = False``. Hence a robot
+  whose centre is inside the obstacle always gets ``value < 1``.
+
+``value`` is therefore always N_o of an actual body point (an upper bound of
+the minimum that equals it whenever ``converged``), never NaN or inf for finite
+input.
+
+Algorithm (see :mod:`lpjax.collision._solver`): seed from the exact box (p = inf)
+growth distance, found among 30 candidate contact normals; then a fixed number
+of Newton iterations (default 10 regular, 14 bent) on the 8-equation contact
+system in a C^1 point/normal chart of both Lp surfaces; no p-continuation is
+needed (p = 2..1000). A bent robot is cut into ``pieces`` (default 4) straight
+boxes for seeding and its best ``starts`` (default 3) seeds are all solved.
+
+Gradients: ``jax.custom_jvp``. The value's tangent is the envelope theorem
+``d value = d_theta [N_o(w(v*)) + lambda* (F(v*) - 1)]`` (implicit
+differentiation of the KKT system, first order), the point's and the
+multiplier's tangents solve the linearised KKT system of the multiplier form;
+no derivative flows through the iterations. Differentiable in both poses
+(position, and the quaternion through the homogeneous rotation formula) and in
+every shape parameter (half-lengths, curvature, p).
+
+Batching: every leaf (poses, shape parameters) may carry leading batch axes;
+they are broadcast against each other explicitly (mismatch -> ``ValueError``).
+The pairs are processed ``chunk_size`` at a time (``lax.map`` over chunks,
+``vmap`` inside), so memory is bounded by the chunk, not the batch.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import _config  # noqa: F401  (x64)
+from .. import _validate as V_
+from .._pytree import build, is_concrete, pytree_dataclass
+from ..geometry.shapes import BentCuboid, Cuboid
+from ..se3 import Pose
+from . import _kernels as K
+from . import _solver as S
+
+Array = jax.Array
+
+#: Pairs per chunk (``lax.map`` over chunks, ``vmap`` inside). About 1.5 kB of
+#: live intermediates per pair, so a chunk of 1024 stays near 1.5 MB (in cache;
+#: measured faster than 4096 on this 2-core machine).
+DEFAULT_CHUNK_SIZE = 1024
+DEFAULT_ITERATIONS = {"regular": 10, "bent": 24}
+DEFAULT_PIECES = 8
+DEFAULT_STARTS = 6
+
+
+@pytree_dataclass
+class Clearance:
+    """Result of :func:`clearance` for a batch of (robot pose, obstacle) pairs.
+
+    Attributes:
+        value: min over the robot body of the obstacle's body function, (...);
+            > 1 means no contact (module docstring for the containment cases).
+        point: robot-frame body point attaining ``value``, (..., 3).
+        multiplier: lambda of ``n + lambda grad F(point) = 0``, (...); > 0 at a
+            surface minimum (the sign condition), 0 in the containment cases.
+        converged: the Newton residual fell below tolerance (or the obstacle
+            centre is inside the robot), (...) bool.
+        iterations: Newton iterations until the residual fell below tolerance,
+            (...) int32 (the kernel always runs the fixed count).
+    """
+
+    value: Array  # (...)
+    point: Array  # (..., 3)
+    multiplier: Array  # (...)
+    converged: Array  # (...)
+    iterations: Array  # (...)
+
+
+# ----------------------------------------------------------------------------- validation
+def _check_inputs(robot, robot_pose, obstacle, obstacle_pose):
+    if not isinstance(robot, (Cuboid, BentCuboid)):
+        raise ValueError(
+            "robot: expected lpjax.Cuboid (also Ellipsoid/Sphere) or lpjax.BentCuboid, got "
+            f"{type(robot).__name__}"
+        )
+    if not isinstance(obstacle, Cuboid):
+        raise ValueError(
+            "obstacle: expected lpjax.Cuboid (also Ellipsoid/Sphere: Cuboids with p = 2), got "
+            f"{type(obstacle).__name__}; bent obstacles are not supported"
+        )
+    for name, pose in (("robot_pose", robot_pose), ("obstacle_pose", obstacle_pose)):
+        if not isinstance(pose, Pose):
+            raise ValueError(f"{name}: expected an lpjax.Pose, got {type(pose).__name__}")
+        V_.check_last_dim(f"{name}.position", pose.position, 3)
+        V_.check_last_dim(f"{name}.quaternion", pose.quaternion, 4)
+        V_.check_finite(f"{name}.position", pose.position)
+        V_.check_finite(f"{name}.quaternion", pose.quaternion)
+    for name, shape in (("robot", robot), ("obstacle", obstacle)):
+        V_.check_last_dim(f"{name}.half_lengths", shape.half_lengths, 3)
+        V_.check_finite(f"{name}.half_lengths", shape.half_lengths)
+        V_.check_finite(f"{name}.p", shape.p)
+        if is_concrete(shape.p) and not np.all(np.asarray(shape.p, float) >= 2.0):
+            raise ValueError(
+                f"{name}.p: clearance supports Lp exponents 2 <= p < inf (its chart and "
+                f"Newton system need p >= 2), got {np.asarray(shape.p)!r}"
+            )
+        if is_concrete(shape.half_lengths) and not np.all(
+            np.asarray(shape.half_lengths, float) > 0
+        ):
+            raise ValueError(f"{name}.half_lengths: every entry must be > 0")
+    if isinstance(robot, BentCuboid):
+        V_.check_finite("robot.curvature", robot.curvature)
+
+
+def _leaves(robot, robot_pose, obstacle, obstacle_pose):
+    bent = isinstance(robot, BentCuboid)
+    kappa = robot.curvature if bent else jnp.zeros(())
+    named = [
+        ("robot.half_lengths", robot.half_lengths, 1),
+        ("robot.p", robot.p, 0),
+        ("robot.curvature", kappa, 0),
+        ("robot_pose.position", robot_pose.position, 1),
+        ("robot_pose.quaternion", robot_pose.quaternion, 1),
+        ("obstacle.half_lengths", obstacle.half_lengths, 1),
+        ("obstacle.p", obstacle.p, 0),
+        ("obstacle_pose.position", obstacle_pose.position, 1),
+        ("obstacle_pose.quaternion", obstacle_pose.quaternion, 1),
+    ]
+    arrays = [jnp.asarray(x, jnp.float64) for _, x, _ in named]
+    batches = [a.shape[: a.ndim - k] for a, (_, _, k) in zip(arrays, named, strict=True)]
+    try:
+        batch = tuple(np.broadcast_shapes(*batches))
+    except ValueError:
+        desc = ", ".join(
+            f"{n} batch {bs}" for (n, _, _), bs in zip(named, batches, strict=True) if bs != ()
+        )
+        raise ValueError(
+            "clearance: the leading batch dimensions of the arguments do not broadcast: "
+            f"{desc}. Give poses and shape parameters batch shapes that broadcast "
+            "(e.g. (N,) poses against a single obstacle, or (T, 1) robot poses against "
+            "(1, M) obstacle poses)."
+        ) from None
+    out = [
+        jnp.broadcast_to(a, batch + a.shape[a.ndim - k :])
+        for a, (_, _, k) in zip(arrays, named, strict=True)
+    ]
+    return batch, out
+
+
+# ----------------------------------------------------------------------------- one pair
+def _frame(th):
+    hl_r, p_r, k_r, pos_r, q_r, hl_o, p_o, pos_o, q_o = th
+    return K.relative_frame(pos_r, q_r, pos_o, q_o)
+
+
+def _robot_level_grad(v, hl_r, p_r, k_r, bent):
+    if bent:
+        return K.bent_value_grad(v, hl_r, k_r, p_r)
+    return K.lp_value_grad(v, hl_r, p_r)
+
+
+def _kkt(z, th, bent):
+    """Multiplier-form residuals G(v, lambda; theta) (DESIGN.md item 3)."""
+    v, lam = z[:3], z[3]
+    hl_r, p_r, k_r, _, _, hl_o, p_o, _, _ = th
+    a, b = _frame(th)
+    _, g_o = K.lp_value_grad(K.mv(a, v) + b, hl_o, p_o)
+    f, g_f = _robot_level_grad(v, hl_r, p_r, k_r, bent)
+    return jnp.concatenate([K.tv(a, g_o) + lam * g_f, (f - 1.0)[None]])
+
+
+def _lagrangian(v, lam, th, bent):
+    hl_r, p_r, k_r, _, _, hl_o, p_o, _, _ = th
+    a, b = _frame(th)
+    f, _ = _robot_level_grad(v, hl_r, p_r, k_r, bent)
+    return K.lp_value(K.mv(a, v) + b, hl_o, p_o) + lam * (f - 1.0)
+
+
+def _primal(th, bent, iters, pieces, starts):
+    hl_r, p_r, k_r, _, _, hl_o, p_o, _, _ = th
+    a, b = _frame(th)
+    sol = S.solve_pair(
+        a, b, hl_r, p_r, k_r, hl_o, p_o, bent=bent, iters=iters, pieces=pieces, starts=starts
+    )
+    c_o = -K.tv(a, b)  # obstacle centre in the robot frame
+    f_co, _ = _robot_level_grad(c_o, hl_r, p_r, k_r, bent)
+    inside = f_co <= 1.0
+    v_centre = K.lp_value(b, hl_o, p_o)  # robot centre (v = 0) in the obstacle frame
+    use_centre = (~inside) & ((v_centre < sol["value"]) | ~jnp.isfinite(sol["value"]))
+    v_s = jnp.where(jnp.all(jnp.isfinite(sol["v"])), sol["v"], jnp.zeros(3))
+    _, g_o = K.lp_value_grad(K.mv(a, v_s) + b, hl_o, p_o)
+    _, g_f = _robot_level_grad(v_s, hl_r, p_r, k_r, bent)
+    lam = -K.dot(K.tv(a, g_o), g_f) / jnp.maximum(K.dot(g_f, g_f), 1e-300)
+    value = jnp.where(inside, 0.0, jnp.where(use_centre, v_centre, sol["value"]))
+    point = jnp.where(inside, c_o, jnp.where(use_centre, jnp.zeros(3), v_s))
+    mult = jnp.where(inside | use_centre, 0.0, lam)
+    conv = inside | (sol["converged"] & ~use_centre)
+    count = jnp.where(inside, 0, sol["count"])
+    masks = (inside, use_centre)
+    return (value, point, mult, conv.astype(jnp.float64), count.astype(jnp.float64)), masks
+
+
+@functools.cache
+def _pair_fn(bent: bool, iters: int, pieces: int, starts: int):
+    @jax.custom_jvp
+    def pair(th):
+        out, _ = _primal(th, bent, iters, pieces, starts)
+        return out
+
+    @pair.defjvp
+    def pair_jvp(primals, tangents):
+        (th,), (dth,) = primals, tangents
+        out, (inside, use_centre) = _primal(th, bent, iters, pieces, starts)
+        value, point, mult, conv, count = out
+        th = jax.tree_util.tree_map(jax.lax.stop_gradient, th)
+        v = jnp.where(inside | use_centre, jnp.zeros(3), point)
+        lam = mult
+        # Surface case: envelope theorem for the value, IFT for (v, lambda).
+        _, dval_s = jax.jvp(lambda t: _lagrangian(v, lam, t, bent), (th,), (dth,))
+        z = jnp.concatenate([v, lam[None]])
+        jz = jax.jacfwd(lambda zz: _kkt(zz, th, bent))(z)
+        # Masks come from primal values only (a tangent-dependent predicate would
+        # not transpose): a non-finite KKT matrix gives zero point/multiplier tangents.
+        ok = jnp.all(jnp.isfinite(jz))
+        jz = jnp.where(ok, jz, jnp.eye(4))
+        _, gth = jax.jvp(lambda t: _kkt(z, t, bent), (th,), (dth,))
+        dz = jnp.where(ok, S.solve_matrix(jz, -gth), 0.0)
+        # Guard case (robot centre) and containment case (obstacle centre).
+        _, dval_c = jax.jvp(lambda t: K.lp_value(_frame(t)[1], t[5], t[6]), (th,), (dth,))
+
+        def centre(t):
+            a, b = _frame(t)
+            return -K.tv(a, b)
+
+        _, dco = jax.jvp(centre, (th,), (dth,))
+        dvalue = jnp.where(inside, 0.0, jnp.where(use_centre, dval_c, dval_s))
+        dpoint = jnp.where(inside, dco, jnp.where(use_centre, jnp.zeros(3), dz[:3]))
+        dmult = jnp.where(inside | use_centre, 0.0, dz[3])
+        zero = jnp.zeros(())
+        return out, (dvalue, dpoint, dmult, zero, zero)
+
+    return pair
+
+
+@functools.partial(jax.jit, static_argnames=("bent", "iters", "pieces", "starts", "chunk"))
+def _clearance_flat(leaves, *, bent, iters, pieces, starts, chunk):
+    pair = _pair_fn(bent, iters, pieces, starts)
+    vpair = jax.vmap(pair)
+    n = leaves[0].shape[0]
+    if n <= chunk:
+        return vpair(tuple(leaves))
+    return _chunked(vpair, tuple(leaves), chunk)
+
+
+def _chunked(vpair, leaves, chunk):
+    """lax.map over chunks of ``chunk`` pairs (padded with copies of the first pair)."""
+    n = leaves[0].shape[0]
+    m = -(-n // chunk)
+    pad = m * chunk - n
+
+    def prep(x):
+        if pad:
+            x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])])
+        return x.reshape((m, chunk) + x.shape[1:])
+
+    outs = jax.lax.map(vpair, tuple(prep(x) for x in leaves))
+    return tuple(o.reshape((m * chunk,) + o.shape[2:])[:n] for o in outs)
+
+
+def clearance(
+    robot: Cuboid | BentCuboid,
+    robot_pose: Pose,
+    obstacle: Cuboid,
+    obstacle_pose: Pose,
+    *,
+    chunk_size: int | None = None,
+    iterations: int | None = None,
+    pieces: int | None = None,
+    starts: int | None = None,
+) -> Clearance:
+    r"""Minimum of the obstacle's body function over the robot's solid body, batched.
+
+    .. math::  \text{value} = \min_{v \in \mathcal{B}_r} N_o(g_o^{-1}(g_r(v)))
+
+    (paper eqn two_stage_opt over the solid body; value > 1: no contact). See
+    the module docstring for exactly what is returned when one body contains the
+    other's centre, for the algorithm and for the gradients.
+
+    Args:
+        robot: :class:`~lpjax.Cuboid` (p >= 2; Ellipsoid, Sphere) or
+            :class:`~lpjax.BentCuboid` (any valid curvature, 0 included).
+        robot_pose: :class:`~lpjax.Pose` with any batch shape.
+        obstacle: :class:`~lpjax.Cuboid` (p >= 2), own p and half-lengths; its
+            leaves may carry batch axes (``half_lengths`` (..., 3), ``p`` (...)).
+        obstacle_pose: :class:`~lpjax.Pose`.
+        chunk_size: pairs per chunk (default :data:`DEFAULT_CHUNK_SIZE`); memory
+            is bounded by the chunk.
+        iterations: Newton iterations (default 10 regular, 14 bent).
+        pieces: bent robots only: straight boxes used for seeding (default 4).
+        starts: bent robots only: seeds solved per pair (default 3).
+
+    Returns:
+        :class:`Clearance` with the broadcast batch shape of all arguments.
+
+    Raises:
+        ValueError: unsupported shape types, p < 2, non-finite poses or shape
+            parameters, or batch shapes that do not broadcast (naming them).
+    """
+    _check_inputs(robot, robot_pose, obstacle, obstacle_pose)
+    bent = isinstance(robot, BentCuboid)
+    chunk = DEFAULT_CHUNK_SIZE if chunk_size is None else int(chunk_size)
+    if chunk < 1:
+        raise ValueError(f"chunk_size: expected a positive integer, got {chunk_size!r}")
+    iters = DEFAULT_ITERATIONS["bent" if bent else "regular"] if iterations is None else iterations
+    if int(iters) < 1:
+        raise ValueError(f"iterations: expected a positive integer, got {iterations!r}")
+    pieces = DEFAULT_PIECES if pieces is None else int(pieces)
+    starts = DEFAULT_STARTS if starts is None else int(starts)
+    if pieces < 1 or not 1 <= starts <= 30 * pieces:
+        raise ValueError(
+            f"pieces, starts: need pieces >= 1 and 1 <= starts <= 30 * pieces, got "
+            f"{pieces!r}, {starts!r}"
+        )
+    batch, leaves = _leaves(robot, robot_pose, obstacle, obstacle_pose)
+    n = int(np.prod(batch)) if batch else 1
+    core = [x.shape[len(batch) :] for x in leaves]
+    flat = [x.reshape((n,) + c) for x, c in zip(leaves, core, strict=True)]
+    value, point, mult, conv, count = _clearance_flat(
+        tuple(flat),
+        bent=bent,
+        iters=int(iters),
+        pieces=pieces if bent else 1,
+        starts=starts if bent else 1,
+        chunk=chunk,
+    )
+    return build(
+        Clearance,
+        value=value.reshape(batch),
+        point=point.reshape(batch + (3,)),
+        multiplier=mult.reshape(batch),
+        converged=jax.lax.stop_gradient(conv).reshape(batch) > 0.5,
+        iterations=jax.lax.stop_gradient(count).astype(jnp.int32).reshape(batch),
+    )

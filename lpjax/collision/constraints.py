@@ -1,0 +1,534 @@
+r"""Safety constraints in analytic form (paper section VI), for the planner.
+
+For one robot pose ``g_t`` and one obstacle pose ``g_j`` the planner carries an
+auxiliary closest point ``v`` (robot frame) and, in the multiplier form, a
+Lagrange multiplier ``lam``. With
+
+.. math::
+
+    w = g_j^{-1}(g_t(v)) \quad\text{(obstacle frame)}, \qquad
+    n = R_t^\top R_j \nabla N_j(w) \quad\text{(DESIGN.md item 4: a direction,
+    rotations only)},
+
+the residuals are (equalities ``== 0``, inequalities ``>= 0`` meaning satisfied):
+
+**Multiplier form** (DESIGN.md item 3, well posed: 4 equations in 4 unknowns)::
+
+    eq   = [n + lam * grad F(v)  (3),  F(v) - 1  (1)]
+    ineq = [lam,  N_j(w) - 1 - margin,  (bent only) N_j(w(c_i)) - N_j(w), i = 1..8]
+
+``lam > 0`` is the sign condition (the paper remarks after Prop. 4 and eqn
+sufficient_bent1 that both sign tests say "the multiplier is positive").
+
+**Paper form** (Theorems 2-3, Propositions 3-4; eqns necessary_regular /
+necessary_bent, two_stage_equality_regular / two_stage_equality_bent,
+sufficient_regular / sufficient_bent1, two_stage_inequality,
+8_constraint_top / 8_constraint_bottom)::
+
+    regular: eq   = [P n (3, rank 2),  F(v) - 1]          P = I - V v^T
+             ineq = [-n^T v,  N_j(w) - 1 - margin]
+    bent:    eq   = [P n (3, rank 2),  F(v) - 1]          P = I - Qbar^{-T} V nu^T Qbar^T
+             ineq = [-n^T Qbar nu,  N_j(w) - 1 - margin,  N_j(w(c_i)) - N_j(w), i = 1..8]
+
+with ``nu = B^{-1}(v)`` the unbent coordinates and ``Qbar = dB/du`` at ``nu``
+(the corrected Q-bar of :mod:`lpjax.geometry.projections`).
+
+Inequalities are always ordered ``sign, safety, corners`` (corners ``xi_1..4`` at
+``z = +sigma_3`` then ``chi_1..4``, :meth:`BentCuboid.corners`); the names are in
+:attr:`SafetyResiduals.names`.
+
+Note:
+    Normalisation. V, W and U are the gradients of the norms themselves, not of
+    norm^p (DESIGN.md item 5), and F is the normalised body function
+    (DESIGN.md item 2), level 1 for every curvature including 0. On the surface
+    (F = 1) the paper's quantities are positive multiples of ours, so every
+    equation and every sign is the paper's. In particular, at a KKT point with
+    multiplier ``lam`` one has ``-n^T v = lam`` (regular) and
+    ``-n^T Qbar nu = lam`` (bent), by Euler's relation ``nu^T grad N(nu) = N(nu)``.
+
+Note:
+    Corner inequalities are written non-strictly (``>= 0``), as an NLP needs,
+    where the paper writes ``>``. They make sense for the bent body, whose only
+    non-convex face is the concave one (Remark 5); for a regular body they are
+    implied by convexity and are not emitted.
+
+Every kernel here is for one instance (one pose, one obstacle) and is written to
+be ``jax.vmap``-ed and differentiated with ``jax.jacfwd``;
+:func:`residuals_grid` and :func:`residuals_and_jacobian` are the vmapped twins
+over (time nodes x obstacles).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import _config  # noqa: F401  (x64)
+from .. import _validate as V_
+from .._pytree import build, is_concrete, pytree_dataclass
+from ..geometry.shapes import BentCuboid, Cuboid
+from ..se3 import Pose
+from . import _kernels as K
+
+Array = jax.Array
+
+FORMS = ("multiplier", "paper")
+
+EQ_NAMES_MULTIPLIER = ("stationarity_x", "stationarity_y", "stationarity_z", "surface")
+EQ_NAMES_PAPER = ("projection_x", "projection_y", "projection_z", "surface")
+CORNER_NAMES = tuple(f"corner_xi{i}" for i in range(1, 5)) + tuple(
+    f"corner_chi{i}" for i in range(1, 5)
+)
+INEQ_NAMES_REGULAR = ("sign", "safety")
+INEQ_NAMES_BENT = INEQ_NAMES_REGULAR + CORNER_NAMES
+
+
+@pytree_dataclass(static=("names",))
+class SafetyResiduals:
+    """Named safety residuals for one or many (pose, obstacle) pairs.
+
+    Attributes:
+        eq: equality residuals, (..., 4); 0 when satisfied.
+        ineq: inequality residuals, (..., k), k = 2 (regular) or 10 (bent);
+            >= 0 when satisfied (safe).
+        names: static tuple of the ``4 + k`` component names, equalities first.
+    """
+
+    eq: Array  # (..., 4)
+    ineq: Array  # (..., k)
+    names: tuple[str, ...]
+
+    @property
+    def eq_names(self) -> tuple[str, ...]:
+        return self.names[:4]
+
+    @property
+    def ineq_names(self) -> tuple[str, ...]:
+        return self.names[4:]
+
+    def stacked(self) -> Array:
+        """``concatenate([eq, ineq], -1)``, (..., 4 + k), ordered like :attr:`names`."""
+        return jnp.concatenate([self.eq, self.ineq], axis=-1)
+
+    def as_dict(self) -> dict[str, Array]:
+        """``{name: residual (...)}``."""
+        s = self.stacked()
+        return {n: s[..., i] for i, n in enumerate(self.names)}
+
+
+@pytree_dataclass(static=("names",))
+class SafetyJacobian:
+    """Residuals and their Jacobians with respect to the planner's variables.
+
+    Each Jacobian is of the stacked residual vector ``r = [eq, ineq]`` (size
+    ``m = 4 + k``, ordered like ``names``).
+
+    Attributes:
+        residuals: the :class:`SafetyResiduals`, (..., 4) and (..., k).
+        position: dr/d(robot position), (..., m, 3).
+        quaternion: dr/d(robot quaternion, wxyz, unnormalised), (..., m, 4).
+        curvature: dr/d(robot curvature), (..., m) (zeros for a regular robot).
+        v: dr/dv, (..., m, 3).
+        lam: dr/dlam, (..., m) (zeros for the paper form).
+        names: static tuple of the residual names.
+    """
+
+    residuals: SafetyResiduals
+    position: Array  # (..., m, 3)
+    quaternion: Array  # (..., m, 4)
+    curvature: Array  # (..., m)
+    v: Array  # (..., m, 3)
+    lam: Array  # (..., m)
+    names: tuple[str, ...]
+
+
+def residual_names(robot: Any, form: str = "multiplier") -> tuple[str, ...]:
+    """Names of the residual components for this robot type and form."""
+    _check_form(form)
+    eq = EQ_NAMES_MULTIPLIER if form == "multiplier" else EQ_NAMES_PAPER
+    return eq + (INEQ_NAMES_BENT if isinstance(robot, BentCuboid) else INEQ_NAMES_REGULAR)
+
+
+# ----------------------------------------------------------------------------- validation
+def _check_form(form: Any) -> None:
+    if form not in FORMS:
+        raise ValueError(f"form: expected one of {FORMS}, got {form!r}")
+
+
+def _check_types(robot: Any, obstacle: Any) -> None:
+    if not isinstance(robot, (Cuboid, BentCuboid)):
+        raise ValueError(
+            f"robot: expected lpjax.Cuboid or lpjax.BentCuboid, got {type(robot).__name__}"
+        )
+    if not isinstance(obstacle, Cuboid):
+        raise ValueError(
+            "obstacle: expected an lpjax.Cuboid (also Ellipsoid/Sphere, which are Cuboids "
+            f"with p = 2); got {type(obstacle).__name__}"
+        )
+
+
+def _check_pose(name: str, pose: Any) -> None:
+    if not isinstance(pose, Pose):
+        raise ValueError(f"{name}: expected an lpjax.Pose, got {type(pose).__name__}")
+    V_.check_finite(f"{name}.position", pose.position)
+    V_.check_finite(f"{name}.quaternion", pose.quaternion)
+
+
+def _check_single(robot, robot_pose, obstacle, obstacle_pose, v, lam, margin) -> None:
+    _check_types(robot, obstacle)
+    _check_pose("robot_pose", robot_pose)
+    _check_pose("obstacle_pose", obstacle_pose)
+    if is_concrete(robot_pose, obstacle_pose):
+        for name, pose in (("robot_pose", robot_pose), ("obstacle_pose", obstacle_pose)):
+            if pose.batch_shape != ():
+                raise ValueError(
+                    f"{name}: the single-instance kernel takes one pose (batch shape ()), got "
+                    f"batch shape {pose.batch_shape}; use residuals_grid for batches"
+                )
+    V_.check_shape("v", v, (3,))
+    V_.check_finite("v", v)
+    if lam is not None:
+        if np.ndim(lam) != 0:
+            raise ValueError(f"lam: expected a scalar, got shape {np.shape(lam)}")
+        V_.check_finite("lam", lam)
+    if np.ndim(margin) != 0:
+        raise ValueError(f"margin: expected a scalar, got shape {np.shape(margin)}")
+    V_.check_finite("margin", margin)
+
+
+# ----------------------------------------------------------------------------- kernels
+def _frame(robot_pose: Pose, obstacle_pose: Pose) -> tuple[Array, Array]:
+    """(A, b) with w = A v + b: A = R_j^T R_t, b = R_j^T (t_t - t_j)."""
+    return K.relative_frame(
+        robot_pose.position, robot_pose.quaternion, obstacle_pose.position, obstacle_pose.quaternion
+    )
+
+
+def _common(robot, robot_pose, obstacle, obstacle_pose, v):
+    v = jnp.asarray(v, jnp.float64)
+    a, b = _frame(robot_pose, obstacle_pose)
+    w = K.mv(a, v) + b
+    n_o, g_o = K.lp_value_grad(w, obstacle.half_lengths, obstacle.p)
+    n = K.tv(a, g_o)  # R_t^T R_j grad N_j(w): rotations only (DESIGN.md item 4)
+    return v, a, b, n_o, n
+
+
+def _corner_ineq(robot, a, b, obstacle, n_o):
+    corners = robot.corners()  # (8, 3)
+    wc = K.mm(corners, a.T) + jnp.broadcast_to(b, (8, 3))
+    nc = jax.vmap(lambda x: K.lp_value(x, obstacle.half_lengths, obstacle.p))(wc)
+    return nc - n_o
+
+
+def _robot_value_grad(robot, v):
+    if isinstance(robot, BentCuboid):
+        return K.bent_value_grad(v, robot.half_lengths, robot.curvature, robot.p)
+    return K.lp_value_grad(v, robot.half_lengths, robot.p)
+
+
+def _multiplier_kernel(robot, robot_pose, obstacle, obstacle_pose, v, lam, margin):
+    v, a, b, n_o, n = _common(robot, robot_pose, obstacle, obstacle_pose, v)
+    lam = jnp.asarray(lam, jnp.float64)
+    f, gf = _robot_value_grad(robot, v)
+    eq = jnp.concatenate([n + lam * gf, (f - 1.0)[None]])
+    ineq = [lam[None], (n_o - 1.0 - margin)[None]]
+    if isinstance(robot, BentCuboid):
+        ineq.append(_corner_ineq(robot, a, b, obstacle, n_o))
+    return SafetyResiduals(eq=eq, ineq=jnp.concatenate(ineq), names=residual_names(robot))
+
+
+def _paper_kernel(robot, robot_pose, obstacle, obstacle_pose, v, margin):
+    v, a, b, n_o, n = _common(robot, robot_pose, obstacle, obstacle_pose, v)
+    f, gf = _robot_value_grad(robot, v)
+    if isinstance(robot, BentCuboid):
+        # eqn P_bent: P = I - Qbar^{-T} V nu^T Qbar^T with Qbar^{-T} V = grad F (= U).
+        nu = K.unbend(v, robot.curvature)
+        qnu = K.mv(K.bend_jacobian(nu, robot.curvature), nu)  # Qbar nu
+        proj = n - gf * K.dot(qnu, n)
+        sign = -K.dot(n, qnu)  # eqn sufficient_bent1 (x -1, normalised)
+        extra = [_corner_ineq(robot, a, b, obstacle, n_o)]
+    else:
+        # eqn P_regular: P = I - V v^T, V = grad F.
+        proj = n - gf * K.dot(v, n)
+        sign = -K.dot(n, v)  # eqn sufficient_regular (x -1)
+        extra = []
+    eq = jnp.concatenate([proj, (f - 1.0)[None]])
+    ineq = jnp.concatenate([sign[None], (n_o - 1.0 - margin)[None]] + extra)
+    return SafetyResiduals(eq=eq, ineq=ineq, names=residual_names(robot, "paper"))
+
+
+def multiplier_residuals(
+    robot: Cuboid | BentCuboid,
+    robot_pose: Pose,
+    obstacle: Cuboid,
+    obstacle_pose: Pose,
+    v: Array,
+    lam: Array,
+    margin: float | Array = 0.0,
+) -> SafetyResiduals:
+    r"""Well-posed multiplier form of the safety constraints (DESIGN.md item 3).
+
+    .. math::
+
+        \text{eq} = [\,n + \lambda \nabla F(v),\; F(v) - 1\,], \qquad
+        \text{ineq} = [\,\lambda,\; N_j(w) - 1 - \text{margin},\;
+        N_j(w(c_i)) - N_j(w)\ (\text{bent})\,]
+
+    with ``w = obstacle_pose^{-1}(robot_pose(v))`` and
+    ``n = R_t^T R_j grad N_j(w)``. Four equations in the four unknowns
+    ``(v, lam)``; their Jacobian is non-singular at a non-degenerate closest
+    point, so LICQ holds, unlike the paper form (P n = 0 has rank 2).
+
+    Args:
+        robot: :class:`~lpjax.Cuboid` or :class:`~lpjax.BentCuboid` (any curvature,
+            exactly 0 included).
+        robot_pose: one :class:`~lpjax.Pose` (batch shape ()).
+        obstacle: :class:`~lpjax.Cuboid` (ellipsoids and spheres are Cuboids with
+            p = 2), with its own p.
+        obstacle_pose: one :class:`~lpjax.Pose`.
+        v: auxiliary closest point in the robot frame, (3,).
+        lam: multiplier, scalar.
+        margin: safety margin on the obstacle norm (traced), scalar.
+
+    Returns:
+        :class:`SafetyResiduals` with ``eq`` (4,) and ``ineq`` (2,) (regular) or
+        (10,) (bent), ordered ``sign, safety, corners``.
+    """
+    _check_single(robot, robot_pose, obstacle, obstacle_pose, v, lam, margin)
+    return _multiplier_kernel(robot, robot_pose, obstacle, obstacle_pose, v, lam, margin)
+
+
+def paper_residuals(
+    robot: Cuboid | BentCuboid,
+    robot_pose: Pose,
+    obstacle: Cuboid,
+    obstacle_pose: Pose,
+    v: Array,
+    margin: float | Array = 0.0,
+) -> SafetyResiduals:
+    r"""The paper's form of the safety constraints (Theorems 2-3, Props. 3-4).
+
+    Regular robot (4 eq, 2 ineq):
+
+    * eqn necessary_regular: ``P n = 0`` with ``P = I - V v^T`` (eqn P_regular),
+      3 equations of rank 2;
+    * eqn two_stage_equality_regular: ``F(v) - 1 = 0``;
+    * eqn sufficient_regular (Prop. 4) as ``-n^T v >= 0``;
+    * eqn two_stage_inequality: ``N_j(w) - 1 - margin >= 0``.
+
+    Bent robot (4 eq, 10 ineq):
+
+    * eqn necessary_bent: ``P n = 0`` with ``P = I - Qbar^{-T} V nu^T Qbar^T``
+      (eqn P_bent), ``nu = B^{-1}(v)``, ``Qbar = dB/du`` (corrected Q-bar);
+    * eqn two_stage_equality_bent in the normalised form ``F(v) - 1 = 0``;
+    * eqn sufficient_bent1 as ``-n^T Qbar nu >= 0``;
+    * eqn two_stage_inequality;
+    * eqns 8_constraint_top / 8_constraint_bottom:
+      ``N_j(w(xi_i)) - N_j(w) >= 0``, ``N_j(w(chi_i)) - N_j(w) >= 0``.
+
+    Inequalities are ordered ``sign, safety, corners`` (see :attr:`names`).
+
+    Args:
+        robot, robot_pose, obstacle, obstacle_pose, v, margin: as in
+            :func:`multiplier_residuals`.
+
+    Returns:
+        :class:`SafetyResiduals`.
+    """
+    _check_single(robot, robot_pose, obstacle, obstacle_pose, v, None, margin)
+    return _paper_kernel(robot, robot_pose, obstacle, obstacle_pose, v, margin)
+
+
+# ----------------------------------------------------------------------------- batching
+def _shape_axes(shape: Any, batched: bool) -> Any:
+    """vmap in_axes for a shape pytree: 0 on leaves that carry a leading batch axis."""
+    core = {"half_lengths": 1, "curvature": 0, "p": 0}
+    fields = {}
+    for name in ("half_lengths", "curvature", "p"):
+        if name == "curvature" and not isinstance(shape, BentCuboid):
+            continue
+        leaf = getattr(shape, name)
+        fields[name] = 0 if (batched and jnp.ndim(leaf) > core[name]) else None
+    return build(type(shape), **fields)
+
+
+def _leading(shape: Any) -> tuple[int, ...]:
+    sizes = set()
+    core = {"half_lengths": 1, "curvature": 0, "p": 0}
+    for name, k in core.items():
+        if name == "curvature" and not isinstance(shape, BentCuboid):
+            continue
+        leaf = jnp.asarray(getattr(shape, name))
+        if leaf.ndim > k + 1:
+            raise ValueError(
+                f"{type(shape).__name__}.{name}: at most one leading batch axis is allowed "
+                f"here, got shape {leaf.shape}"
+            )
+        if leaf.ndim == k + 1:
+            sizes.add(leaf.shape[0])
+    return tuple(sizes)
+
+
+def _check_grid(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin):
+    _check_form(form)
+    _check_types(robot, obstacles)
+    _check_pose("robot_poses", robot_poses)
+    _check_pose("obstacle_poses", obstacle_poses)
+    if len(robot_poses.batch_shape) != 1:
+        raise ValueError(f"robot_poses: expected batch shape (T,), got {robot_poses.batch_shape}")
+    if len(obstacle_poses.batch_shape) != 1:
+        raise ValueError(
+            f"obstacle_poses: expected batch shape (M,), got {obstacle_poses.batch_shape}"
+        )
+    t, m = robot_poses.batch_shape[0], obstacle_poses.batch_shape[0]
+    for name, shp, n in (("robot", robot, t), ("obstacles", obstacles, m)):
+        for size in _leading(shp):
+            if size != n:
+                raise ValueError(
+                    f"{name}: batched shape parameters have leading size {size}, but the "
+                    f"poses give {n}"
+                )
+    V_.check_shape("v", v, (t, m, 3))
+    V_.check_finite("v", v)
+    if form == "multiplier":
+        if lam is None:
+            raise ValueError("lam: required for form='multiplier', shape (T, M)")
+        V_.check_shape("lam", lam, (t, m))
+        V_.check_finite("lam", lam)
+    if np.ndim(margin) != 0:
+        raise ValueError(f"margin: expected a scalar, got shape {np.shape(margin)}")
+    V_.check_finite("margin", margin)
+
+
+def _grid_fn(form, robot, obstacles, kernel_args_fn):
+    """vmap a single-instance kernel over obstacles (inner) then nodes (outer)."""
+    r_axes = _shape_axes(robot, True)
+    o_axes = _shape_axes(obstacles, True)
+
+    def inner(rob, pose_t, obs, pose_j, v, lam, margin):
+        return kernel_args_fn(rob, pose_t, obs, pose_j, v, lam, margin)
+
+    over_obstacles = jax.vmap(inner, in_axes=(None, None, o_axes, 0, 0, 0, None))
+    r_axes_inner = r_axes
+    return jax.vmap(over_obstacles, in_axes=(r_axes_inner, 0, None, None, 0, 0, None))
+
+
+def _kernel_for(form):
+    if form == "multiplier":
+        return _multiplier_kernel
+    return lambda rob, pt, obs, pj, v, lam, margin: _paper_kernel(rob, pt, obs, pj, v, margin)
+
+
+def residuals_grid(
+    form: str,
+    robot: Cuboid | BentCuboid,
+    robot_poses: Pose,
+    obstacles: Cuboid,
+    obstacle_poses: Pose,
+    v: Array,
+    lam: Array | None = None,
+    margin: float | Array = 0.0,
+) -> SafetyResiduals:
+    """Safety residuals over (time nodes x obstacles), vmapped.
+
+    Args:
+        form: ``"multiplier"`` (:func:`multiplier_residuals`) or ``"paper"``
+            (:func:`paper_residuals`).
+        robot: one shape, or one with a leading time axis on its leaves (e.g. a
+            BentCuboid with ``curvature`` (T,)).
+        robot_poses: poses with batch shape (T,).
+        obstacles: a Cuboid whose leaves carry a leading obstacle axis
+            (``half_lengths`` (M, 3), ``p`` (M,)) or a single Cuboid shared by all.
+        obstacle_poses: batch shape (M,).
+        v: closest points, (T, M, 3).
+        lam: multipliers, (T, M) (multiplier form only).
+        margin: scalar.
+
+    Returns:
+        :class:`SafetyResiduals` with ``eq`` (T, M, 4), ``ineq`` (T, M, k).
+    """
+    _check_grid(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin)
+    return _residuals_grid(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin)
+
+
+def _residuals_grid(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin):
+    v = jnp.asarray(v, jnp.float64)
+    lam = jnp.zeros(v.shape[:2]) if lam is None else jnp.asarray(lam, jnp.float64)
+    margin = jnp.asarray(margin, jnp.float64)
+    fn = _grid_fn(form, robot, obstacles, _kernel_for(form))
+    return fn(robot, robot_poses, obstacles, obstacle_poses, v, lam, margin)
+
+
+def _jac_kernel(form):
+    kern = _kernel_for(form)
+
+    def f(rob, pose_t, obs, pose_j, v, lam, margin):
+        def stacked(pos, quat, kappa, vv, ll):
+            if isinstance(rob, BentCuboid):
+                r = build(BentCuboid, half_lengths=rob.half_lengths, curvature=kappa, p=rob.p)
+            else:
+                r = rob
+            pt = build(Pose, position=pos, quaternion=quat)
+            return kern(r, pt, obs, pose_j, vv, ll, margin).stacked()
+
+        kappa = rob.curvature if isinstance(rob, BentCuboid) else jnp.zeros(())
+        args = (pose_t.position, pose_t.quaternion, kappa, v, lam)
+        res = kern(rob, pose_t, obs, pose_j, v, lam, margin)
+        jac = jax.jacfwd(stacked, argnums=(0, 1, 2, 3, 4))(*args)
+        d_pos, d_quat, d_k, d_v, d_lam = jac
+        if not isinstance(rob, BentCuboid):
+            d_k = jnp.zeros_like(d_k)
+        if form == "paper":
+            d_lam = jnp.zeros_like(d_lam)
+        return res, d_pos, d_quat, d_k, d_v, d_lam
+
+    return f
+
+
+@partial(jax.jit, static_argnums=0)
+def _residuals_and_jacobian(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin):
+    fn = _grid_fn(form, robot, obstacles, _jac_kernel(form))
+    res, d_pos, d_quat, d_k, d_v, d_lam = fn(
+        robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
+    )
+    return SafetyJacobian(
+        residuals=res,
+        position=d_pos,
+        quaternion=d_quat,
+        curvature=d_k,
+        v=d_v,
+        lam=d_lam,
+        names=res.names,
+    )
+
+
+def residuals_and_jacobian(
+    form: str,
+    robot: Cuboid | BentCuboid,
+    robot_poses: Pose,
+    obstacles: Cuboid,
+    obstacle_poses: Pose,
+    v: Array,
+    lam: Array | None = None,
+    margin: float | Array = 0.0,
+) -> SafetyJacobian:
+    """Jitted residuals and forward-mode Jacobians over (time nodes x obstacles).
+
+    Arguments as in :func:`residuals_grid`. The Jacobians are of the stacked
+    residuals ``[eq, ineq]`` with respect to the robot position, quaternion,
+    curvature, ``v`` and ``lam`` (one ``jax.jacfwd`` per pair, vmapped), i.e. the
+    blocks a collocation NLP needs. Obstacles are data (no derivative).
+
+    Returns:
+        :class:`SafetyJacobian` with leading shape (T, M).
+    """
+    _check_grid(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin)
+    v = jnp.asarray(v, jnp.float64)
+    lam = jnp.zeros(v.shape[:2]) if lam is None else jnp.asarray(lam, jnp.float64)
+    return _residuals_and_jacobian(
+        form, robot, robot_poses, obstacles, obstacle_poses, v, lam, jnp.asarray(margin, float)
+    )

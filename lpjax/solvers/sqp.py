@@ -1,0 +1,1648 @@
+r"""A line-search SQP method with OSQP subproblems, for :class:`~lpjax.solvers.nlp.NLP`.
+
+At an iterate :math:`x_k` with multipliers :math:`(y_E, y_I, z)` the QP subproblem is
+
+.. math::
+
+    \min_d\; g^\top d + \tfrac12 d^\top H d \quad\text{s.t.}\quad
+    c_E + J_E d = 0,\quad c_I + J_I d \ge 0,\quad l - x_k \le d \le u - x_k,
+
+solved by OSQP (one OSQP object per problem, reused: the sparsity patterns of P and
+A are fixed, only values are updated; warm-started with the previous multipliers).
+Its multipliers, in the sign convention of :mod:`lpjax.solvers.nlp`
+(``y = -y_osqp``), become the next estimates (``multiplier_step="full"``; or
+:math:`y + \alpha(y_{QP} - y)`). Without ``y0`` the first estimate is the
+least-squares multiplier (IPOPT-style, sign-constrained, zero if larger than 1e3).
+
+**Hessian** (``SQPOptions.hessian``):
+
+* ``"exact"``: the exact Lagrangian Hessian from the JAX pipeline, made positive
+  definite for OSQP (ADMM needs a convex QP, not just a unique minimiser, so the
+  *full* matrix is convexified). ``convexify="shift"`` (default) tries, in order:
+  (1) H itself; (2) the augmented-Lagrangian matrix :math:`H + \rho \hat J^\top W \hat J`
+  (rows normalised by :math:`W`) over the equality rows and the rows predicted active
+  at this and the previous iteration (inequalities with :math:`y_I > 0`, bounds with
+  :math:`z \ne 0`), with :math:`\tfrac12\rho\|W^{1/2}(\hat J d + \hat c)\|^2` added to
+  the QP: this term vanishes when the prediction is right, so the QP solution and
+  multipliers are unchanged and fast local convergence is kept, while by Finsler's
+  lemma the matrix is positive definite for large :math:`\rho` whenever the reduced
+  Hessian is; :math:`\rho` grows tenfold from :math:`\max(1, \max|H_{ii}|)` up to
+  ``augment_rho_max`` times that; (3) if the reduced Hessian is indefinite,
+  :math:`H + \rho_{max} \hat J^\top W \hat J + \delta I` with :math:`\delta` chosen
+  IPOPT-style (start at ``delta_init`` or :math:`\delta_{last}/3`, multiply by 100 the
+  first time and by 8 afterwards), so :math:`\delta` only covers the negative
+  curvature left in the null space (what IPOPT's inertia correction achieves on its
+  KKT matrix). Positive definiteness is tested by the pivots of a sparse symmetric
+  :math:`LDL^\top` (SuperLU, symmetric mode, diagonal pivots). On top of that an
+  adaptive proximal term (``proximal``, Levenberg-Marquardt-like soft trust region)
+  grows after short steps and vanishes after full steps.
+  ``convexify="eigen"`` clips the eigenvalues of the dense matrix at
+  ``eigen_floor``:math:`\cdot\max(1, \|H\|)` (small problems only).
+* ``"bfgs"``: damped BFGS (Powell), dense (small problems): with
+  :math:`s = x_{k+1} - x_k`, :math:`r = \nabla_x L(x_{k+1}) - \nabla_x L(x_k)` (both at
+  the new multipliers), :math:`\theta = 1` if :math:`s^\top r \ge 0.2\, s^\top B s`,
+  else :math:`\theta = 0.8\, s^\top B s / (s^\top B s - s^\top r)`,
+  :math:`\bar r = \theta r + (1-\theta) B s`,
+  :math:`B \leftarrow B - B s s^\top B / s^\top B s + \bar r \bar r^\top / s^\top \bar r`.
+
+**Globalisation**: the :math:`\ell_1` merit function
+:math:`\phi_\nu(x) = f(x) + \nu\,(\|c_E\|_1 + \|\min(c_I, 0)\|_1)` (bounds hold exactly:
+trial points are clipped into :math:`[l, u]`), backtracking Armijo line search
+:math:`\phi(x + \alpha d) \le \phi(x) + \eta\alpha D\phi`, with
+:math:`D\phi = g^\top d + \nu(v_{lin}(d) - v(x))` where :math:`v_{lin}` is the
+:math:`\ell_1` violation of the linearised constraints at the computed step (0 for an
+exact consistent QP). The required penalty is
+:math:`\nu_{req} = \max(1.1\|y\|_\infty,\ g^\top d / (0.9 (v - v_{lin})))` (the second
+term only when :math:`g^\top d > 0`; it guarantees :math:`D\phi \le -0.1\nu(v - v_{lin})`);
+``penalty_update="powell"`` sets :math:`\nu \leftarrow \max(\nu_{req}, (\nu +
+\nu_{req})/2)` (may decrease), ``"monotone"`` only increases it. A rejected full step
+gets one second-order correction (SOC): the QP is re-solved with constants
+:math:`c(x + d) - J d` (Maratos effect).
+
+**Accuracy / polishing**: OSQP's tolerance is ``qp_eps_factor`` times the KKT error
+(clipped to ``[qp_eps_min, qp_eps_max]``), so it tightens as the iterates converge.
+With ``polish=True`` each QP is solved first without polishing; then OSQP's
+polishing runs warm-started from that solution and, when it fails or does not
+verify, an exact primal-dual active-set refinement on the sparse KKT system
+(:func:`_active_set_refine`). The polished step is accepted only if it passes the
+merit test at the full step (Armijo, possibly after SOC); otherwise the unpolished
+ADMM solution is used with the backtracking line search.
+
+**Elastic mode**: when the QP is primal infeasible (or ADMM does not converge, or the
+multipliers exceed ``elastic_multiplier_threshold``: a nearly inconsistent
+linearisation, SNOPT's rule), the :math:`\ell_1`-relaxed QP
+
+.. math::
+
+    \min_{d, p, q, t}\; g^\top d + \tfrac12 d^\top H d + \rho\,(1^\top p + 1^\top q + 1^\top t)
+    \;\text{s.t.}\; c_E + J_E d = p - q,\; c_I + J_I d + t \ge 0,\; p, q, t \ge 0
+
+is solved instead (always feasible), increasing :math:`\rho` tenfold (up to
+``elastic_penalty_max``) until the linearised violation drops by 10% of the
+first-order achievable decrease, and the iteration continues from its step.
+**Local infeasibility** is declared when the violation :math:`v(x)` exceeds the
+tolerance and cannot be reduced to first order:
+:math:`\chi(x) = v(x) - \min_{\|d\|_\infty \le 1} v_{lin}(d) \le`
+``infeasibility_tol``:math:`\cdot v(x)` (an LP, solved with HiGHS), checked when the
+QP is infeasible or the line search stalls (step < 1e-3) at an infeasible point.
+
+**Termination**: IPOPT-style scaled KKT residuals
+(:func:`lpjax.solvers.nlp.kkt_residuals`) at the current point, with the newest
+multipliers (also those of the QP just solved at that point); SOLVED requires the
+primal infeasibility <= ``constr_viol_tol`` (default ``tol``) and the scaled dual
+infeasibility and complementarity <= ``tol``. Every other outcome returns the best
+iterate seen (smallest KKT error), ``best_iterate=True``, with the failing status;
+INFEASIBLE returns the point where infeasibility was detected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any
+
+import jax
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from .nlp import (
+    NLP,
+    CompiledNLP,
+    KKTResiduals,
+    SolveResult,
+    Status,
+    compile_nlp,
+    kkt_residuals,
+)
+
+jax.config.update("jax_enable_x64", True)
+
+__all__ = ["SQPOptions", "solve"]
+
+_OSQP_SOLVED = 1
+_OSQP_SOLVED_INACCURATE = 2
+_OSQP_PRIMAL_INFEASIBLE = (3, 4)
+_OSQP_DUAL_INFEASIBLE = (5, 6)
+_OSQP_MAX_ITER = 7
+_OSQP_TIME_LIMIT = 8
+_OSQP_NON_CVX = 9
+_OSQP_INF = 1e30
+
+
+@dataclasses.dataclass(frozen=True)
+class SQPOptions:
+    """Options of :func:`solve` (defaults in brackets).
+
+    Attributes:
+        max_iter: maximum number of SQP iterations [200].
+        tol: tolerance on the scaled KKT residuals [1e-6].
+        constr_viol_tol: tolerance on the (unscaled) primal infeasibility [``tol``].
+        time_limit: wall-clock limit in seconds, checked every iteration, in the line
+            search and passed to OSQP [inf].
+        verbose: print an IPOPT-style iteration table [False].
+        hessian: ``"exact"`` (sparse, exact Lagrangian Hessian) or ``"bfgs"`` (damped
+            BFGS, dense: small problems) ["exact"].
+        convexify: for the exact Hessian, ``"shift"`` (augmentation, then delta*I until
+            the sparse LDL^T has positive pivots) or ``"eigen"`` (eigenvalue clipping,
+            dense: small problems) ["shift"].
+        augment: with ``"shift"``, first try the augmented-Lagrangian convexification
+            on the predicted active rows (keeps superlinear convergence) [True].
+        augment_rho_max: largest augmentation weight, relative to
+            ``rho_0 = max(1, max|diag H|)`` (rows of J-hat are normalised); when the
+            augmented matrix is still indefinite there, delta*I is added to it [1e3].
+        proximal: adaptive proximal term ``prox * I`` added to the convexified exact
+            Hessian (Levenberg-Marquardt-like, a soft trust region in the null space of
+            the active constraints): multiplied by 4 after a step with alpha < 0.1
+            (starting at 1e-4 max(1, max|diag H|)), divided by 4 after a full step
+            (and dropped below 1e-8 of that scale), so it vanishes near a solution and
+            the local convergence stays superlinear [True].
+        delta_init, delta_min, delta_max: shift parameters [1e-4, 1e-20, 1e20].
+        eigen_floor: relative eigenvalue floor for ``"eigen"`` [1e-4].
+        bfgs_damping: Powell damping threshold [0.2].
+        penalty_init: initial l1 merit penalty [1.0].
+        penalty_update: ``"powell"`` (nu = max(nu_req, (nu + nu_req)/2), may decrease)
+            or ``"monotone"`` (never decreases) ["powell"].
+        multiplier_step: ``"auto"`` (the QP multipliers, except after a delta-shifted
+            Hessian, whose QP multipliers carry an O(delta * step) error: then
+            least-squares multipliers on the QP's active set at the new point),
+            ``"full"`` (always the QP multipliers) or ``"alpha"``
+            (y + alpha (y_qp - y)) ["auto"].
+        armijo: sufficient-decrease constant eta [1e-4].
+        backtrack: step reduction factor [0.5].
+        min_alpha: smallest step before the line search fails [1e-10].
+        second_order_correction: try a SOC when the full step is rejected [True].
+        ls_multipliers: without ``y0``, start from least-squares multipliers [True].
+        polish: polish each QP solution (OSQP polishing, else an exact active-set
+            refinement); the polished step is used only if it passes the merit test
+            at the full step [True].
+        elastic_penalty_max: largest elastic penalty rho [1e8].
+        elastic_multiplier_threshold: QP multipliers larger than this times
+            ``max(1, ||grad f||_inf)`` signal a nearly inconsistent linearisation: the
+            elastic QP is used instead (SNOPT's rule) [1e6].
+        infeasibility_tol: relative first-order decrease below which an infeasible
+            point is declared locally infeasible [1e-6].
+        qp_eps_max, qp_eps_min, qp_eps_factor: OSQP eps_abs = eps_rel =
+            clip(factor * KKT error, min, max) [1e-3, 1e-10, 1e-2].
+        qp_max_iter: OSQP iteration limit (one retry with 4x more; a normal QP that still
+            does not converge is treated like an infeasible one: elastic mode) [5000].
+        osqp_settings: extra OSQP settings (e.g. ``{"rho": 0.1}``) [{}].
+        s_max: IPOPT's multiplier scaling threshold [100.0].
+    """
+
+    max_iter: int = 200
+    tol: float = 1e-6
+    constr_viol_tol: float | None = None
+    time_limit: float = math.inf
+    verbose: bool = False
+    hessian: str = "exact"
+    convexify: str = "shift"
+    augment: bool = True
+    augment_rho_max: float = 1e3
+    proximal: bool = True
+    delta_init: float = 1e-4
+    delta_min: float = 1e-20
+    delta_max: float = 1e20
+    eigen_floor: float = 1e-4
+    bfgs_damping: float = 0.2
+    penalty_init: float = 1.0
+    penalty_update: str = "powell"
+    multiplier_step: str = "auto"
+    armijo: float = 1e-4
+    backtrack: float = 0.5
+    min_alpha: float = 1e-10
+    second_order_correction: bool = True
+    ls_multipliers: bool = True
+    polish: bool = True
+    elastic_penalty_max: float = 1e8
+    elastic_multiplier_threshold: float = 1e6
+    infeasibility_tol: float = 1e-6
+    qp_eps_max: float = 1e-3
+    qp_eps_min: float = 1e-10
+    qp_eps_factor: float = 1e-2
+    qp_max_iter: int = 5000
+    osqp_settings: dict[str, Any] = dataclasses.field(default_factory=dict)
+    s_max: float = 100.0
+
+    def __post_init__(self) -> None:
+        if self.hessian not in ("exact", "bfgs"):
+            raise ValueError(f"hessian must be 'exact' or 'bfgs', got {self.hessian!r}")
+        if self.convexify not in ("shift", "eigen"):
+            raise ValueError(f"convexify must be 'shift' or 'eigen', got {self.convexify!r}")
+        if self.max_iter < 0 or int(self.max_iter) != self.max_iter:
+            raise ValueError("max_iter must be a non-negative integer")
+        if not self.tol > 0:
+            raise ValueError("tol must be positive")
+        if not self.time_limit > 0:
+            raise ValueError("time_limit must be positive (seconds)")
+        if self.penalty_update not in ("powell", "monotone"):
+            raise ValueError("penalty_update must be 'powell' or 'monotone'")
+        if self.multiplier_step not in ("auto", "full", "alpha"):
+            raise ValueError("multiplier_step must be 'auto', 'full' or 'alpha'")
+        if not 0 < self.backtrack < 1 or not 0 < self.armijo < 0.5:
+            raise ValueError("need 0 < backtrack < 1 and 0 < armijo < 0.5")
+
+
+# ----------------------------------------------------------------------------------------
+# OSQP wrapper with a fixed sparsity pattern
+# ----------------------------------------------------------------------------------------
+
+
+def _assemble(shape: tuple[int, int], blocks: list[tuple[np.ndarray, np.ndarray]]) -> Any:
+    """CSC structure from coordinate blocks; returns (indices, indptr, perm).
+
+    The k-th coordinate over all blocks (in order) refers to value ``k`` of the value
+    vector; ``perm`` maps CSC positions to value indices (``data = values[perm]``).
+    """
+    rows = np.concatenate([b[0] for b in blocks]) if blocks else np.zeros(0, np.int64)
+    cols = np.concatenate([b[1] for b in blocks]) if blocks else np.zeros(0, np.int64)
+    ids = np.arange(1, rows.size + 1, dtype=np.float64)
+    m = sp.csc_matrix(sp.coo_matrix((ids, (rows, cols)), shape=shape))
+    m.sort_indices()
+    if m.nnz != rows.size:
+        raise AssertionError("duplicate coordinates in QP assembly")
+    return m.indices.copy(), m.indptr.copy(), m.data.astype(np.int64) - 1
+
+
+@dataclasses.dataclass
+class _QPSol:
+    x: np.ndarray
+    y: np.ndarray
+    status: int
+    status_str: str
+    iters: int
+    x_pol: np.ndarray | None = None
+    y_pol: np.ndarray | None = None
+
+
+def _qp_residuals(
+    P: sp.csc_matrix,
+    q: np.ndarray,
+    A: sp.csc_matrix,
+    l: np.ndarray,
+    u: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+) -> tuple[float, float, float]:
+    """(stationarity, primal violation, complementarity) of an OSQP-form QP solution.
+
+    OSQP convention: ``P x + q + A^T y = 0``, ``y_i < 0`` only at ``l_i``, ``> 0`` only at
+    ``u_i``; ``P`` is the full symmetric matrix.
+    """
+    ax = A @ x
+    stat = float(np.max(np.abs(P @ x + q + A.T @ y), initial=0.0))
+    with np.errstate(invalid="ignore"):
+        prim = float(np.max(np.maximum(l - ax, 0.0), initial=0.0))
+        prim = max(prim, float(np.max(np.maximum(ax - u, 0.0), initial=0.0)))
+        gl = np.where(y < 0, -y * (ax - l), 0.0)
+        gu = np.where(y > 0, y * (u - ax), 0.0)
+    comp = float(np.max(np.abs(np.concatenate([gl, gu])), initial=0.0))
+    return stat, prim, comp
+
+
+def _active_set_refine(
+    P: sp.csc_matrix,
+    q: np.ndarray,
+    A: sp.csc_matrix,
+    l: np.ndarray,
+    u: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    max_iter: int = 15,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    r"""Exact QP solution by a primal-dual active-set (semismooth Newton) iteration.
+
+    Started from an approximate ADMM solution ``(x, y)`` (OSQP signs), the working set is
+    ``{i: y_i + (a_i^T x - l_i) < 0}`` (lower) and ``{i: y_i + (a_i^T x - u_i) > 0}``
+    (upper), equality rows always; each step solves the equality-constrained KKT system
+    :math:`[P, A_W^\top; A_W, -\epsilon I]` (sparse LU, tiny dual regularisation for
+    dependent rows, five steps of iterative refinement) until the working set repeats.
+    The result is returned only if it verifies (stationarity, feasibility and
+    complementarity to ~1e-9 relative); otherwise None.
+    """
+    import scipy.sparse.linalg as spla
+
+    n, m = x.size, l.size
+    big = 1e29
+    fl = l > -big
+    fu = u < big
+    eq = fl & fu & (l == u)
+    scale_b = 1.0 + float(np.max(np.abs(np.concatenate([l[fl], u[fu]])), initial=0.0))
+    scale_q = 1.0 + float(np.max(np.abs(q), initial=0.0))
+    # dual regularisation small against the Schur complement A P^-1 A^T ~ 1/|P|
+    reg = 1e-10 / (1.0 + float(np.max(np.abs(P.diagonal()), initial=0.0)))
+    W_prev: np.ndarray | None = None
+    for _ in range(max_iter):
+        ax = A @ x
+        lo = eq | (fl & (y + (ax - l) < 0))
+        up = ~lo & fu & (y + (ax - u) > 0)
+        W = lo | up
+        if W_prev is not None and np.array_equal(W, W_prev):
+            break
+        W_prev = W
+        AW = A[np.flatnonzero(W)]
+        k = AW.shape[0]
+        b = np.where(lo, l, u)[W]
+        K0 = sp.bmat([[P, AW.T], [AW, sp.csc_matrix((k, k))]], format="csc")
+        Kr = sp.bmat([[P, AW.T], [AW, -reg * sp.identity(k)]], format="csc")
+        rhs = np.concatenate([-q, b])
+        try:
+            lu = spla.splu(Kr)
+            s = lu.solve(rhs)
+            for _ in range(5):
+                s = s + lu.solve(rhs - K0 @ s)
+        except Exception:
+            return None
+        if not np.all(np.isfinite(s)):
+            return None
+        x = s[:n]
+        y = np.zeros(m)
+        y[W] = s[n:]
+    stat, prim, comp = _qp_residuals(P, q, A, l, u, x, y)
+    if stat <= 1e-9 * scale_q and prim <= 1e-9 * scale_b and comp <= 1e-9 * scale_q * scale_b:
+        return x, y
+    return None
+
+
+def _sign_constrained_lstsq(
+    A: sp.csc_matrix, g: np.ndarray, nonneg: np.ndarray, max_drop: int = 5
+) -> np.ndarray | None:
+    r""":math:`\min_w \|A w - g\|_2` with :math:`w_j \ge 0` where ``nonneg`` (approximately).
+
+    Each pass solves the regularised augmented system
+    :math:`[I, A; A^\top, -\epsilon I][r; w] = [g; 0]` by sparse LU (exact least squares,
+    tiny Tikhonov term for dependent columns); columns whose sign-constrained
+    coefficient comes out negative are fixed at 0 and the system is re-solved, at most
+    ``max_drop`` times (an NNLS-style active-set loop; the remaining negatives are
+    clipped). Returns None if the factorisation fails.
+    """
+    import scipy.sparse.linalg as spla
+
+    n, k = A.shape
+    keep = np.ones(k, dtype=bool)
+    w = np.zeros(k)
+    scale = 1.0 + float(np.max(np.abs(A.data), initial=0.0)) ** 2
+    for _ in range(max_drop + 1):
+        idx = np.flatnonzero(keep)
+        Ak = A[:, idx]
+        K = sp.bmat(
+            [[sp.identity(n), Ak], [Ak.T, -1e-12 * scale * sp.identity(idx.size)]], format="csc"
+        )
+        try:
+            sol = spla.splu(K).solve(np.concatenate([g, np.zeros(idx.size)]))
+        except RuntimeError:
+            return None
+        if not np.all(np.isfinite(sol)):
+            return None
+        w = np.zeros(k)
+        w[idx] = sol[n:]
+        bad = nonneg & (w < 0.0)
+        if not np.any(bad):
+            break
+        keep &= ~bad
+    w[nonneg] = np.maximum(w[nonneg], 0.0)
+    return w
+
+
+class _QP:
+    """An OSQP problem whose P (upper triangle) and A patterns are fixed."""
+
+    def __init__(
+        self, n: int, m: int, p_blocks: list[Any], a_blocks: list[Any], settings: dict[str, Any]
+    ) -> None:
+        self.n, self.m = n, m
+        self.p_ind, self.p_ptr, self.p_perm = _assemble((n, n), p_blocks)
+        self.a_ind, self.a_ptr, self.a_perm = _assemble((m, n), a_blocks)
+        self.settings = settings
+        self.solver: osqp.OSQP | None = None
+        self.y_last: np.ndarray | None = None
+        self.refine = True
+        self.n_refined = 0
+
+    def solve(
+        self,
+        pvals: np.ndarray,
+        q: np.ndarray,
+        avals: np.ndarray,
+        l: np.ndarray,
+        u: np.ndarray,
+        *,
+        eps: float,
+        max_iter: int,
+        time_limit: float,
+        polish: bool,
+        warm: bool = True,
+    ) -> _QPSol:
+        px = np.ascontiguousarray(pvals[self.p_perm], dtype=np.float64)
+        ax = np.ascontiguousarray(avals[self.a_perm], dtype=np.float64)
+        run = dict(
+            eps_abs=eps,
+            eps_rel=eps,
+            max_iter=int(max_iter),
+            time_limit=max(float(time_limit), 1e-3),
+        )
+        if self.solver is None:
+            P = sp.csc_matrix((px, self.p_ind, self.p_ptr), shape=(self.n, self.n))
+            A = sp.csc_matrix((ax, self.a_ind, self.a_ptr), shape=(self.m, self.n))
+            s = osqp.OSQP()
+            s.setup(
+                P,
+                q,
+                A,
+                l,
+                u,
+                verbose=False,
+                polishing=False,
+                warm_starting=True,
+                **run,
+                **self.settings,
+            )
+            self.solver = s
+        else:
+            s = self.solver
+            s.update(Px=px, Ax=ax, q=q, l=l, u=u)
+            s.update_settings(polishing=False, check_termination=25, **run)
+            if warm and self.y_last is not None:
+                s.warm_start(x=np.zeros(self.n), y=self.y_last)
+        r = s.solve(raise_error=False)
+        sol = _QPSol(
+            np.array(r.x, dtype=np.float64),
+            np.array(r.y, dtype=np.float64),
+            int(r.info.status_val),
+            str(r.info.status),
+            int(r.info.iter),
+        )
+        usable = (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE, _OSQP_MAX_ITER)
+        if sol.status in usable and polish and _finite(sol.x, sol.y):
+            P = sp.csc_matrix((px, self.p_ind, self.p_ptr), shape=(self.n, self.n))
+            P = sp.csc_matrix(P + sp.triu(P, k=1, format="csc").T)
+            A = sp.csc_matrix((ax, self.a_ind, self.a_ptr), shape=(self.m, self.n))
+            lc = np.maximum(l, -_OSQP_INF)
+            uc = np.minimum(u, _OSQP_INF)
+            start = (sol.x, sol.y)
+            zc = np.clip(A @ sol.x, lc, uc)
+            margin = 1e-9 * (1.0 + float(np.max(np.abs(sol.y), initial=0.0)))
+            # OSQP's polishing guesses the active set as z - l < -y or u - z < y; when
+            # none is active it only prints a notice, so it is skipped (the exact
+            # refinement below covers that case)
+            any_active = bool(np.any(zc - lc < -sol.y - margin) or np.any(uc - zc < sol.y - margin))
+            if sol.status != _OSQP_MAX_ITER and any_active:  # OSQP polishing, warm start
+                s.update_settings(polishing=True, check_termination=1)
+                rp = s.solve(raise_error=False)
+                s.update_settings(polishing=False, check_termination=25)
+                if int(rp.info.status_polish) == 1:
+                    xp = np.array(rp.x, dtype=np.float64)
+                    yp = np.array(rp.y, dtype=np.float64)
+                    start = (xp, yp)
+                    st_, pr_, co_ = _qp_residuals(P, q, A, lc, uc, xp, yp)
+                    tol_ = 1e-9 * (1.0 + float(np.max(np.abs(q), initial=0.0)))
+                    if max(st_, pr_) <= tol_ and co_ <= tol_:
+                        sol.x_pol, sol.y_pol = xp, yp
+            if sol.x_pol is None and self.refine:
+                ref = _active_set_refine(P, q, A, lc, uc, start[0], start[1])
+                if ref is not None:
+                    sol.x_pol, sol.y_pol = ref
+                    self.n_refined += 1
+            if sol.status == _OSQP_MAX_ITER and sol.x_pol is not None:
+                sol.status, sol.status_str = _OSQP_SOLVED_INACCURATE, "solved (refined)"
+        if sol.status in (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE):
+            self.y_last = (sol.y_pol if sol.y_pol is not None else sol.y).copy()
+        return sol
+
+
+# ----------------------------------------------------------------------------------------
+# The solver
+# ----------------------------------------------------------------------------------------
+
+
+class _Failure(Exception):
+    """Ends the solve with ``status`` unless ``retry`` (more regularisation may help)."""
+
+    def __init__(self, status: Status, detail: str, retry: bool = False) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+        self.retry = retry
+
+
+def _viol(ce: np.ndarray, ci: np.ndarray) -> float:
+    return float(np.sum(np.abs(ce)) + np.sum(np.maximum(-ci, 0.0)))
+
+
+def _finite(*arrays: Any) -> bool:
+    return all(bool(np.all(np.isfinite(a))) for a in arrays)
+
+
+@dataclasses.dataclass
+class _Point:
+    x: np.ndarray
+    f: float
+    g: np.ndarray
+    ce: np.ndarray
+    ci: np.ndarray
+    je: np.ndarray  # CSC data
+    ji: np.ndarray
+    Je: sp.csc_matrix
+    Ji: sp.csc_matrix
+
+
+@dataclasses.dataclass
+class _Step:
+    d: np.ndarray
+    ye: np.ndarray
+    yi: np.ndarray
+    z: np.ndarray
+    vlin: float
+    kind: str  # "qp", "pol", "el"
+    dHd: float
+    raw: _QPSol | None = None
+
+
+class _SQP:
+    def __init__(self, cnlp: CompiledNLP, params: Any, opts: SQPOptions, t0: float) -> None:
+        self.c = cnlp
+        self.p = params
+        self.o = opts
+        self.t0 = t0
+        self.n, self.me, self.mi = cnlp.n, cnlp.m_eq, cnlp.m_in
+        self.lb, self.ub = cnlp.lb, cnlp.ub
+        self.cv_tol = opts.tol if opts.constr_viol_tol is None else opts.constr_viol_tol
+        n, me, mi = self.n, self.me, self.mi
+        self.bidx = np.flatnonzero(np.isfinite(self.lb) | np.isfinite(self.ub))
+        nb = self.bidx.size
+        # Hessian layout (upper triangle coordinates)
+        self.dense_h = opts.hessian == "bfgs" or opts.convexify == "eigen"
+        if self.dense_h:
+            ri, cj = np.triu_indices(n)
+            order = np.lexsort((ri, cj))
+            self.h_r, self.h_c = ri[order], cj[order]
+        self.augment = False
+        if not self.dense_h:
+            pat = cnlp.hess_pattern
+            self.augment = opts.augment and (me + mi) > 0
+            if self.augment:
+                jp = sp.vstack([cnlp.jac_eq_pattern, cnlp.jac_in_pattern]).astype(np.float64)
+                jtj = sp.triu(sp.csc_matrix(jp.T @ jp), format="csc")
+                union = sp.csc_matrix((pat.astype(np.float64) + jtj) != 0)
+                if union.nnz <= max(4 * pat.nnz, 20 * n):
+                    pat = union
+                else:
+                    self.augment = False
+            pat = sp.csc_matrix(pat)
+            pat.sort_indices()
+            self.h_r = pat.indices.astype(np.int64)
+            self.h_c = np.repeat(np.arange(n), np.diff(pat.indptr))
+            hp = cnlp.hess_pattern
+            self.hp_r = hp.indices.astype(np.int64)
+            self.hp_c = np.repeat(np.arange(n), np.diff(hp.indptr))
+            ids = np.arange(1, self.h_r.size + 1, dtype=np.float64)
+            pos = sp.csc_matrix((ids, pat.indices, pat.indptr), shape=(n, n))
+            self.h_map = np.asarray(pos[self.hp_r, self.hp_c]).ravel().astype(np.int64) - 1
+        self.h_diag = np.flatnonzero(self.h_r == self.h_c)
+        self.h_diag = self.h_diag[np.argsort(self.h_r[self.h_diag])]
+        er, ec = self._coords(cnlp.jac_eq_pattern)
+        ir, ic = self._coords(cnlp.jac_in_pattern)
+        self.je_pat, self.ji_pat = cnlp.jac_eq_pattern, cnlp.jac_in_pattern
+        settings = dict(opts.osqp_settings)
+        # normal QP: rows [eq; in; bounded vars]
+        a_blocks = [(er, ec), (ir + me, ic), (np.arange(nb) + me + mi, self.bidx)]
+        self.qp = _QP(n, me + mi + nb, [(self.h_r, self.h_c)], a_blocks, settings)
+        self.nb = nb
+        # elastic QP: variables [d, p (me), q (me), t (mi)], rows [eq; in; all vars; slacks]
+        ns = 2 * me + mi
+        self.ns = ns
+        ar = np.arange
+        ea_blocks = [
+            (er, ec),
+            (ir + me, ic),
+            (ar(n) + me + mi, ar(n)),
+            (ar(me), n + ar(me)),  # -p
+            (ar(me), n + me + ar(me)),  # +q
+            (me + ar(mi), n + 2 * me + ar(mi)),  # +t
+            (me + mi + n + ar(ns), n + ar(ns)),  # slack >= 0
+        ]
+        self.eqp = _QP(n + ns, me + mi + n + ns, [(self.h_r, self.h_c)], ea_blocks, settings)
+        self.aug: dict[str, Any] | None = None
+        self.active_sig: Any = None
+        self.rho_aug = 0.0
+        self.delta_last = 0.0
+        self.prox = 0.0
+        self.h_scale = 1.0  # max(1, max|diag H|) of the raw (unconvexified) Hessian
+        self.B = np.eye(n) if opts.hessian == "bfgs" else None
+        self.penalty = opts.penalty_init
+        self.rho_el = 0.0
+        self.counts = {
+            "qp": 0,
+            "elastic": 0,
+            "soc": 0,
+            "polished": 0,
+            "lp": 0,
+            "qp_iter": 0,
+            "f_evals": 0,
+            "deriv_evals": 0,
+            "hess_evals": 0,
+        }
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _coords(pat: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
+        return pat.indices.astype(np.int64), np.repeat(
+            np.arange(pat.shape[1], dtype=np.int64), np.diff(pat.indptr)
+        )
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def remaining(self) -> float:
+        return self.o.time_limit - self.elapsed()
+
+    def point(self, x: np.ndarray) -> _Point:
+        f, g, ce, ci, je, ji = self.c.eval_derivs(x, self.p)
+        self.counts["deriv_evals"] += 1
+        Je = CompiledNLP.with_data(self.je_pat, je)
+        Ji = CompiledNLP.with_data(self.ji_pat, ji)
+        return _Point(x, f, g, ce, ci, je, ji, Je, Ji)
+
+    def fc(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        self.counts["f_evals"] += 1
+        return self.c.eval_fc(x, self.p)
+
+    def kkt(self, pt: _Point, ye: np.ndarray, yi: np.ndarray, z: np.ndarray) -> KKTResiduals:
+        return kkt_residuals(
+            pt.x, pt.g, pt.Je, pt.Ji, pt.ce, pt.ci, ye, yi, z, self.lb, self.ub, self.o.s_max
+        )
+
+    def qp_eps(self, kkt: KKTResiduals) -> float:
+        """OSQP tolerance: a fraction of the KKT error (tightened as it falls)."""
+        o = self.o
+        return float(np.clip(o.qp_eps_factor * kkt.error, o.qp_eps_min, o.qp_eps_max))
+
+    # ------------------------------------------------------------------ Hessian
+    def hessian_values(
+        self, pt: _Point, ye: np.ndarray, yi: np.ndarray, z: np.ndarray, extra_delta: float
+    ) -> tuple[np.ndarray, float, Any]:
+        """Convexified Hessian: (upper values in the QP layout, delta used, full matrix).
+
+        The full matrix is sparse (scipy CSC) for ``convexify="shift"`` and dense for
+        ``"eigen"`` and BFGS. Order of attempts for ``"shift"``: H itself; the augmented
+        matrix ``H + rho M`` for increasing rho (see :meth:`_augment_matrix`); then
+        ``H + rho_0 M + delta I`` (``rho_0 = 0`` without augmentation) with delta grown
+        IPOPT-style from the last successful value until a sparse LDL^T (symmetric-mode
+        SuperLU with diagonal pivots) has only positive pivots. ``extra_delta``
+        (retries) is a temporary lower bound on delta and is not remembered. Sets
+        ``self.aug`` (the augmentation entering the QP linear term) or None.
+        """
+        n, o = self.n, self.o
+        self.aug = None
+        if self.B is not None:
+            Hb = self.B + extra_delta * np.eye(n) if extra_delta > 0 else self.B
+            return Hb[self.h_r, self.h_c].copy(), 0.0, Hb
+        data = self.c.eval_hess_upper(pt.x, ye, yi, self.p)
+        self.counts["hess_evals"] += 1
+        if not _finite(data):
+            raise _Failure(Status.NON_FINITE, "non-finite Lagrangian Hessian")
+        U = CompiledNLP.with_data(self.c.hess_pattern, data)
+        Hs = sp.csc_matrix(U + sp.triu(U, k=1, format="csc").T)
+        self.h_scale = max(1.0, float(np.max(np.abs(Hs.diagonal()), initial=0.0)))
+        if o.convexify == "eigen":
+            w, V = np.linalg.eigh(Hs.toarray())
+            floor = o.eigen_floor * max(1.0, float(np.max(np.abs(w))))
+            wc = np.maximum(w, floor) + extra_delta
+            Hc = (V * wc) @ V.T
+            Hc = 0.5 * (Hc + Hc.T)
+            return Hc[self.h_r, self.h_c].copy(), float(max(0.0, floor - w.min())), Hc
+        eye = sp.identity(n, format="csc")
+        if extra_delta <= 0.0 and self._is_pd(Hs):
+            return self._layout(data, 0.0), 0.0, Hs
+        base, vals = Hs, self._layout(data, 0.0)
+        if self.augment:
+            aug = self._augment_matrix(pt, Hs, yi, z)
+            if aug is not None:
+                M, rho0, info = aug
+                mvals = np.asarray(M[self.h_r, self.h_c]).ravel()
+                rho_max = rho0 * o.augment_rho_max
+                rho = rho0 if self.rho_aug <= 0 else max(rho0 * 1e-2, self.rho_aug / 10.0)
+                rho = min(rho, rho_max)
+                while extra_delta <= 0.0:
+                    Ha = sp.csc_matrix(Hs + rho * M)
+                    if self._is_pd(Ha):
+                        self.rho_aug = rho
+                        self.aug = dict(info, rho=rho)
+                        return vals + rho * mvals, 0.0, Ha
+                    if rho >= rho_max:
+                        break
+                    rho = min(10.0 * rho, rho_max)
+                # the reduced Hessian is indefinite (or extra regularisation is asked
+                # for): delta on top of the largest augmentation, so that delta only has
+                # to cover the negative curvature left in the null space of J-hat
+                base = sp.csc_matrix(Hs + rho_max * M)
+                vals = vals + rho_max * mvals
+                self.aug = dict(info, rho=rho_max)
+        # delta shift: IPOPT-like inertia correction on the full matrix
+        if self.delta_last == 0.0:
+            delta = o.delta_init
+        else:
+            delta = max(o.delta_min, self.delta_last / 3.0)
+        delta = max(delta, extra_delta)
+        first = self.delta_last == 0.0
+        while not self._is_pd(sp.csc_matrix(base + delta * eye)):
+            delta *= 100.0 if first else 8.0
+            if delta > o.delta_max:
+                raise _Failure(
+                    Status.NON_FINITE, "Hessian could not be convexified (delta > delta_max)"
+                )
+        if extra_delta <= 0.0:
+            self.delta_last = delta
+        vals = vals.copy()
+        vals[self.h_diag] += delta
+        return vals, delta, sp.csc_matrix(base + delta * eye)
+
+    def _augment_matrix(
+        self, pt: _Point, Hs: Any, yi: np.ndarray, z: np.ndarray
+    ) -> tuple[sp.csc_matrix, float, dict[str, Any]] | None:
+        r"""Augmented-Lagrangian convexification data :math:`M = \hat J^\top W \hat J`.
+
+        :math:`\hat J` stacks the equality rows and the rows predicted active (inequality
+        rows with positive multiplier, bounds with non-zero multiplier) at this *and*
+        the previous iteration. The
+        equality part is exact for every QP-feasible step; the inequality part only
+        when the prediction is right, hence the stability requirement (far from a
+        solution a wrong prediction would pull the step onto inactive constraints).
+        :math:`W` normalises the rows (:math:`1/\|\hat a_i\|^2`). The QP objective gets
+        :math:`\tfrac12\rho\|W^{1/2}(\hat J d + \hat c)\|^2`,
+        which vanishes where those constraints are active: neither the QP solution nor
+        its multipliers change when the prediction is right, while
+        :math:`H + \rho M` is positive definite for large :math:`\rho` whenever the
+        reduced Hessian is (Finsler's lemma), so fast local convergence is kept.
+        Returns ``(M, rho_0, active-set info)`` with ``rho_0 = max(1, max|diag H|)``, or
+        None.
+        """
+        n = self.n
+        act_i = np.flatnonzero(yi > 0.0)
+        lo_b = np.flatnonzero(z > 0.0)
+        up_b = np.flatnonzero(z < 0.0)
+        prev = self.active_sig
+        self.active_sig = (act_i, lo_b, up_b)
+        if prev is None:  # only the (always active) equality rows: exact for any step
+            act_i = lo_b = up_b = np.zeros(0, dtype=np.int64)
+        else:  # rows predicted active at this and at the previous iteration
+            act_i = np.intersect1d(act_i, prev[0])
+            lo_b = np.intersect1d(lo_b, prev[1])
+            up_b = np.intersect1d(up_b, prev[2])
+        bvec = np.zeros(n)
+        bvec[lo_b] = 1.0
+        bvec[up_b] = 1.0
+        M = sp.diags(bvec, format="csc")
+        # rows are normalised (weights w = 1/||row||^2), so every constraint direction
+        # gets the same curvature rho: M = sum_i w_i a_i a_i^T
+        w_e = self._row_weights(pt.Je)
+        w_i = self._row_weights(pt.Ji[act_i]) if act_i.size else np.zeros(0)
+        if self.me:
+            M = M + pt.Je.T @ sp.diags(w_e) @ pt.Je
+        if act_i.size:
+            Ja = pt.Ji[act_i]
+            M = M + Ja.T @ sp.diags(w_i) @ Ja
+        M = sp.csc_matrix(M)
+        if not float(np.max(M.diagonal(), initial=0.0)) > 0:
+            return None
+        rho0 = max(1.0, float(np.max(np.abs(Hs.diagonal()))))
+        info = {"act_i": act_i, "lo_b": lo_b, "up_b": up_b, "w_e": w_e, "w_i": w_i}
+        return M, rho0, info
+
+    @staticmethod
+    def _row_weights(J: sp.csc_matrix) -> np.ndarray:
+        nrm2 = np.asarray(J.multiply(J).sum(axis=1)).ravel()
+        return np.where(nrm2 > 0, 1.0 / np.maximum(nrm2, 1e-300), 0.0)
+
+    def _layout(self, data: np.ndarray, delta: float) -> np.ndarray:
+        """Hessian data (``hess_pattern`` order) placed in the QP's P layout, plus delta*I."""
+        vals = np.zeros(self.h_r.size)
+        vals[self.h_map] = data
+        if delta:
+            vals[self.h_diag] += delta
+        return vals
+
+    def aug_q(self, pt: _Point, ce: np.ndarray, ci: np.ndarray) -> np.ndarray:
+        r"""QP linear-term change :math:`\rho \hat J^\top W \hat c` of the augmentation."""
+        if self.aug is None:
+            return np.zeros(self.n)
+        a = self.aug
+        r = pt.Je.T @ (a["w_e"] * ce) if self.me else np.zeros(self.n)
+        if a["act_i"].size:
+            r = r + pt.Ji[a["act_i"]].T @ (a["w_i"] * ci[a["act_i"]])
+        x = pt.x
+        lo_b, up_b = a["lo_b"], a["up_b"]
+        r[lo_b] -= self.lb[lo_b] - x[lo_b]
+        r[up_b] -= self.ub[up_b] - x[up_b]
+        return a["rho"] * r
+
+    @staticmethod
+    def _is_pd(M: Any) -> bool:
+        """Positive definiteness via the pivots of a sparse symmetric LDL^T.
+
+        SuperLU in symmetric mode with a fill-reducing symmetric ordering and forced
+        diagonal pivots computes ``P M P^T = L D L^T`` (as ``L U``); M is positive
+        definite iff every pivot (the diagonal of U) is positive. Sparse and
+        single-threaded, so it scales with the band structure and avoids BLAS
+        thread contention.
+        """
+        import scipy.sparse.linalg as spla
+
+        Ms = sp.csc_matrix(M)
+        if not np.all(np.isfinite(Ms.data)):
+            return False
+        try:
+            lu = spla.splu(
+                Ms,
+                permc_spec="MMD_AT_PLUS_A",
+                diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True},
+            )
+        except RuntimeError:  # exactly singular pivot
+            return False
+        piv = lu.U.diagonal()
+        return bool(np.all(piv > 0.0) and np.all(np.isfinite(piv)))
+
+    # ------------------------------------------------------------------ QPs
+    def _check_qp(self, sol: _QPSol, what: str) -> None:
+        if sol.status == _OSQP_TIME_LIMIT:
+            raise _Failure(Status.TIME_LIMIT, f"time limit reached inside the {what}")
+        if sol.status not in (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE):
+            # unbounded / non-convex verdicts: a more regularised Hessian may cure them
+            retry = sol.status in _OSQP_DUAL_INFEASIBLE or sol.status == _OSQP_NON_CVX
+            raise _Failure(Status.QP_FAILURE, f"OSQP {what}: status '{sol.status_str}'", retry)
+        if not _finite(sol.x, sol.y):
+            raise _Failure(Status.QP_FAILURE, f"OSQP {what}: non-finite solution")
+
+    def _run(
+        self,
+        qp: _QP,
+        pvals: np.ndarray,
+        q: np.ndarray,
+        avals: np.ndarray,
+        l: np.ndarray,
+        u: np.ndarray,
+        eps: float,
+        polish: bool,
+        what: str,
+    ) -> _QPSol:
+        rem = self.remaining()
+        if rem <= 0:
+            raise _Failure(Status.TIME_LIMIT, f"time limit reached before the {what}")
+        try:
+            sol = qp.solve(
+                pvals,
+                q,
+                avals,
+                l,
+                u,
+                eps=eps,
+                max_iter=self.o.qp_max_iter,
+                time_limit=min(rem, 1e10),
+                polish=polish,
+            )
+            if sol.status == _OSQP_MAX_ITER:  # one retry, continuing from the ADMM state
+                sol = qp.solve(
+                    pvals,
+                    q,
+                    avals,
+                    l,
+                    u,
+                    eps=eps,
+                    max_iter=4 * self.o.qp_max_iter,
+                    time_limit=min(max(self.remaining(), 1e-3), 1e10),
+                    polish=polish,
+                    warm=False,
+                )
+        except Exception as e:  # OSQPException, ValueError from bad data, ...
+            msg = f"OSQP {what} raised {type(e).__name__}: {e}"
+            code = e.args[0] if e.args else None
+            raise _Failure(Status.QP_FAILURE, msg, retry=code == 4) from e  # 4: non-convex
+        self.counts["qp_iter"] += sol.iters
+        return sol
+
+    def _lin_viol(
+        self, pt: _Point, d: np.ndarray, ce: np.ndarray | None = None, ci: np.ndarray | None = None
+    ) -> float:
+        ce = pt.ce if ce is None else ce
+        ci = pt.ci if ci is None else ci
+        return _viol(ce + pt.Je @ d, ci + pt.Ji @ d)
+
+    def solve_qp(
+        self,
+        pt: _Point,
+        pvals: np.ndarray,
+        Hd: Any,
+        eps: float,
+        ce: np.ndarray | None = None,
+        ci: np.ndarray | None = None,
+        polish: bool | None = None,
+    ) -> tuple[_Step | None, _Step | None, _QPSol]:
+        """Normal QP. Returns (unpolished step, polished step or None, raw solution)."""
+        me, mi = self.me, self.mi
+        ce = pt.ce if ce is None else ce
+        ci = pt.ci if ci is None else ci
+        x, b = pt.x, self.bidx
+        avals = np.concatenate([pt.je, pt.ji, np.ones(self.nb)])
+        lo = np.concatenate([-ce, -ci, self.lb[b] - x[b]])
+        hi = np.concatenate([-ce, np.full(mi, np.inf), self.ub[b] - x[b]])
+        pol = self.o.polish if polish is None else polish
+        q = pt.g + self.aug_q(pt, ce, ci)
+        sol = self._run(self.qp, pvals, q, avals, lo, hi, eps, pol, "QP")
+        self.counts["qp"] += 1
+        if sol.status in _OSQP_PRIMAL_INFEASIBLE or sol.status == _OSQP_MAX_ITER:
+            # infeasible, or so ill-conditioned (nearly inconsistent) that ADMM stalls:
+            # the caller switches to the elastic QP
+            return None, None, sol
+        self._check_qp(sol, "QP")
+
+        def step(dx: np.ndarray, y: np.ndarray, kind: str) -> _Step:
+            z = np.zeros(self.n)
+            z[b] = -y[me + mi :]
+            z = self._clean_z(z)
+            return _Step(
+                dx,
+                -y[:me],
+                -y[me : me + mi],
+                z,
+                self._lin_viol(pt, dx, ce, ci),
+                kind,
+                float(dx @ (Hd @ dx)),
+                sol,
+            )
+
+        s_u = step(sol.x, sol.y, "qp")
+        s_p = None
+        if sol.x_pol is not None and sol.y_pol is not None and _finite(sol.x_pol, sol.y_pol):
+            s_p = step(sol.x_pol, sol.y_pol, "pol")
+        return s_u, s_p, sol
+
+    def _elastic_data(self, pt: _Point, rho: float, trust: float | None) -> tuple[Any, ...]:
+        n, me, mi, ns = self.n, self.me, self.mi, self.ns
+        x = pt.x
+        avals = np.concatenate(
+            [pt.je, pt.ji, np.ones(n), -np.ones(me), np.ones(me), np.ones(mi), np.ones(ns)]
+        )
+        dl, du = self.lb - x, self.ub - x
+        if trust is not None:
+            dl, du = np.maximum(dl, -trust), np.minimum(du, trust)
+        lo = np.concatenate([-pt.ce, -pt.ci, dl, np.zeros(ns)])
+        hi = np.concatenate([-pt.ce, np.full(mi, np.inf), du, np.full(ns, np.inf)])
+        gq = pt.g + self.aug_q(pt, pt.ce, pt.ci) if trust is None else np.zeros(n)
+        q = np.concatenate([gq, np.full(ns, rho)])
+        return q, avals, lo, hi
+
+    def solve_elastic(
+        self, pt: _Point, pvals: np.ndarray, Hd: Any, eps: float, v0: float, chi: float
+    ) -> _Step:
+        """Elastic (l1-relaxed) QP; rho grows tenfold until the linearised violation drops
+        by 10% of the first-order achievable decrease ``chi`` (or rho reaches its cap)."""
+        n, me, mi = self.n, self.me, self.mi
+        rho = min(max(self.penalty, self.rho_el, 10.0), self.o.elastic_penalty_max)
+        best: _Step | None = None
+        while True:
+            q, avals, lo, hi = self._elastic_data(pt, rho, None)
+            try:
+                sol = self._run(self.eqp, pvals, q, avals, lo, hi, eps, False, "elastic QP")
+                self.counts["elastic"] += 1
+                self._check_qp(sol, "elastic QP")
+            except _Failure as e:
+                if best is None or e.status is Status.TIME_LIMIT:
+                    raise
+                break  # keep the last successful (smaller rho) elastic step
+            d = sol.x[:n]
+            y = sol.y
+            st = _Step(
+                d,
+                -y[:me],
+                -y[me : me + mi],
+                -y[me + mi : me + mi + n],
+                self._lin_viol(pt, d),
+                "el",
+                float(d @ (Hd @ d)),
+                sol,
+            )
+            best = st
+            self.rho_el = rho
+            if v0 - st.vlin >= 0.1 * min(chi, v0) or rho >= self.o.elastic_penalty_max:
+                break
+            rho = min(10.0 * rho, self.o.elastic_penalty_max)
+        best.z = self._clean_z(best.z)
+        return best
+
+    def _clean_z(self, z: np.ndarray) -> np.ndarray:
+        """Zero the bound multipliers of infinite bounds (ADMM noise on free sides)."""
+        return np.where(
+            ((z > 0) & ~np.isfinite(self.lb)) | ((z < 0) & ~np.isfinite(self.ub)), 0.0, z
+        )
+
+    def huge_multipliers(self, pt: _Point, st: _Step) -> bool:
+        """True when the QP multipliers exceed ``elastic_multiplier_threshold`` (scaled)."""
+        ymax = max(
+            float(np.max(np.abs(st.ye), initial=0.0)), float(np.max(np.abs(st.yi), initial=0.0))
+        )
+        gmax = float(np.max(np.abs(pt.g), initial=0.0))
+        return ymax > self.o.elastic_multiplier_threshold * max(1.0, gmax)
+
+    def criticality(self, pt: _Point, v0: float) -> float:
+        r"""Infeasibility criticality :math:`\chi = v(x) - \min_{\|d\|_\infty \le 1} v_{lin}(d)`.
+
+        The LP :math:`\min 1^\top(p + q + t)` s.t. :math:`J_E d - p + q = -c_E`,
+        :math:`J_I d + t \ge -c_I`, :math:`p, q, t \ge 0`, within the bounds and the unit
+        box, is solved with HiGHS (``scipy.optimize.linprog``): ADMM (OSQP) is slow and
+        inaccurate on such degenerate LPs. Returns inf when the LP fails.
+        """
+        import scipy.optimize
+
+        n, me, mi = self.n, self.me, self.mi
+        rem = self.remaining()
+        if rem <= 0:
+            raise _Failure(Status.TIME_LIMIT, "time limit reached before the infeasibility LP")
+        cost = np.concatenate([np.zeros(n), np.ones(2 * me + mi)])
+        Z = sp.csr_matrix
+        a_eq = b_eq = a_ub = b_ub = None
+        if me:
+            a_eq = sp.hstack([pt.Je, -sp.identity(me), sp.identity(me), Z((me, mi))], "csr")
+            b_eq = -pt.ce
+        if mi:
+            a_ub = sp.hstack([-pt.Ji, Z((mi, 2 * me)), -sp.identity(mi)], "csr")
+            b_ub = pt.ci
+        dl = np.maximum(self.lb - pt.x, -1.0)
+        du = np.minimum(self.ub - pt.x, 1.0)
+        bounds = np.concatenate(
+            [np.stack([dl, du], 1), np.tile([0.0, np.inf], (2 * me + mi, 1))], 0
+        )
+        self.counts["lp"] += 1
+        try:
+            res = scipy.optimize.linprog(
+                cost,
+                A_ub=a_ub,
+                b_ub=b_ub,
+                A_eq=a_eq,
+                b_eq=b_eq,
+                bounds=bounds,
+                method="highs",
+                options={"time_limit": float(min(rem, 1e6))},
+            )
+        except Exception:
+            return math.inf
+        if res.status != 0 or res.x is None or not _finite(res.x):
+            return math.inf
+        d = np.clip(res.x[:n], dl, du)
+        return max(0.0, v0 - self._lin_viol(pt, d))
+
+    # ------------------------------------------------------------------ line search
+    def merit(self, f: float, ce: np.ndarray, ci: np.ndarray) -> float:
+        if not (np.isfinite(f) and _finite(ce, ci)):
+            return math.inf
+        return f + self.penalty * _viol(ce, ci)
+
+    def update_penalty(self, pt: _Point, st: _Step, v0: float) -> float:
+        ymax = max(
+            float(np.max(np.abs(st.ye), initial=0.0)), float(np.max(np.abs(st.yi), initial=0.0))
+        )
+        dv = v0 - st.vlin
+        gd = float(pt.g @ st.d)
+        req = 1.1 * ymax
+        if dv > 1e-12 * max(1.0, v0) and gd > 0:
+            req = max(req, gd / (0.9 * dv))  # => D phi <= -0.1 nu (v - v_lin) < 0
+        if self.o.penalty_update == "powell":
+            self.penalty = max(req, 0.5 * (self.penalty + req))
+        elif self.penalty < req:
+            self.penalty = 1.25 * req
+        return gd + self.penalty * (st.vlin - v0)
+
+    def line_search(
+        self,
+        pt: _Point,
+        st: _Step,
+        v0: float,
+        pvals: np.ndarray,
+        Hd: Any,
+        eps: float,
+        full_only: bool = False,
+    ) -> tuple[Any, ...] | None:
+        """Returns (alpha, x_new, f, ce, ci, step) or None (rejected)."""
+        o = self.o
+        dphi = self.update_penalty(pt, st, v0)
+        phi0 = pt.f + self.penalty * v0
+        tiny = abs(dphi) <= 1e2 * np.finfo(float).eps * max(1.0, abs(phi0))
+        alpha = 1.0
+        while True:
+            if self.remaining() <= 0:
+                raise _Failure(Status.TIME_LIMIT, "time limit reached in the line search")
+            xt = np.clip(pt.x + alpha * st.d, self.lb, self.ub)
+            ft, cet, cit = self.fc(xt)
+            phit = self.merit(ft, cet, cit)
+            if phit <= phi0 + o.armijo * alpha * min(dphi, 0.0) or (
+                tiny
+                and alpha == 1.0
+                and phit <= phi0 + 1e2 * np.finfo(float).eps * max(1.0, abs(phi0))
+            ):
+                return alpha, xt, ft, cet, cit, st
+            if alpha == 1.0 and o.second_order_correction and st.kind != "el" and np.isfinite(phit):
+                soc = self._soc(pt, st, xt, cet, cit, pvals, Hd, eps, phi0, dphi)
+                if soc is not None:
+                    return soc
+            if full_only:
+                return None
+            alpha *= o.backtrack
+            if alpha < o.min_alpha:
+                return None
+
+    def _soc(
+        self,
+        pt: _Point,
+        st: _Step,
+        xt: np.ndarray,
+        cet: np.ndarray,
+        cit: np.ndarray,
+        pvals: np.ndarray,
+        Hd: Any,
+        eps: float,
+        phi0: float,
+        dphi: float,
+    ) -> tuple[Any, ...] | None:
+        d = xt - pt.x
+        ce_hat = cet - pt.Je @ d
+        ci_hat = cit - pt.Ji @ d
+        try:
+            s_u, s_p, _ = self.solve_qp(pt, pvals, Hd, eps, ce_hat, ci_hat)
+        except _Failure as e:
+            if e.status is Status.TIME_LIMIT:
+                raise
+            return None
+        self.counts["soc"] += 1
+        cand = s_p if s_p is not None else s_u
+        if cand is None:
+            return None
+        xs = np.clip(pt.x + cand.d, self.lb, self.ub)
+        fs, ces, cis = self.fc(xs)
+        if self.merit(fs, ces, cis) <= phi0 + self.o.armijo * min(dphi, 0.0):
+            # keep the multipliers of the original QP, the step of the corrected one
+            return 1.0, xs, fs, ces, cis, dataclasses.replace(st, d=xs - pt.x, kind="soc")
+        return None
+
+    # ------------------------------------------------------------------ multipliers
+    def ls_multipliers(
+        self, pt: _Point, like: _Step | None = None, cap: float = 1e3
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        r"""Sign-constrained least-squares multiplier estimate.
+
+        Solves :math:`\min \|\nabla f - J_E^\top y_E - J_{I,A}^\top y_{I,A} - z_A\|_2`
+        over the equality rows, the inequality rows of an active set A
+        (:math:`y_I \ge 0`) and the active bounds (sign-constrained). Without ``like``
+        (initialisation, IPOPT-style) A holds the violated or active rows and bounds
+        (within 1e-8); with ``like`` (a QP step) A is that QP's active set. Returns None
+        when the solve fails or the estimate exceeds ``cap`` in magnitude (IPOPT's
+        ``constr_mult_init_max`` = 1e3 for the initialisation).
+        """
+        n, me, mi = self.n, self.me, self.mi
+        ye, yi, z = np.zeros(me), np.zeros(mi), np.zeros(n)
+        if like is None:
+            act = np.flatnonzero(pt.ci <= 1e-8)
+            lo_b = np.flatnonzero(pt.x - self.lb <= 1e-8)
+            up_b = np.flatnonzero(self.ub - pt.x <= 1e-8)
+        else:
+            act = np.flatnonzero(like.yi > 0.0)
+            lo_b = np.flatnonzero(like.z > 0.0)
+            up_b = np.flatnonzero(like.z < 0.0)
+        up_b = np.setdiff1d(up_b, lo_b)
+        eye = sp.identity(n, format="csc")
+        A = sp.hstack([pt.Je.T, pt.Ji[act].T, eye[:, lo_b], -eye[:, up_b]], format="csr")
+        if A.shape[1] == 0:
+            return ye, yi, z
+        nonneg = np.concatenate([np.zeros(me, bool), np.ones(A.shape[1] - me, bool)])
+        w = _sign_constrained_lstsq(sp.csc_matrix(A), pt.g, nonneg)
+        if w is None:
+            return None
+        if not _finite(w) or float(np.max(np.abs(w), initial=0.0)) > cap:
+            return None
+        ye = w[:me]
+        yi[act] = w[me : me + act.size]
+        o = me + act.size
+        z[lo_b] = w[o : o + lo_b.size]
+        z[up_b] = -w[o + lo_b.size :]
+        return ye, yi, z
+
+    # ------------------------------------------------------------------ BFGS
+    def bfgs_update(self, old: _Point, new: _Point, ye: np.ndarray, yi: np.ndarray) -> None:
+        assert self.B is not None
+        s = new.x - old.x
+        r = (new.g - new.Je.T @ ye - new.Ji.T @ yi) - (old.g - old.Je.T @ ye - old.Ji.T @ yi)
+        Bs = self.B @ s
+        sBs = float(s @ Bs)
+        if not (sBs > 1e-300 and np.isfinite(sBs)):
+            return
+        sr = float(s @ r)
+        th = 1.0
+        if sr < self.o.bfgs_damping * sBs:
+            th = (1.0 - self.o.bfgs_damping) * sBs / (sBs - sr)
+        rb = th * r + (1.0 - th) * Bs
+        srb = float(s @ rb)
+        if not np.isfinite(srb) or srb <= 0:
+            return
+        B = self.B - np.outer(Bs, Bs) / sBs + np.outer(rb, rb) / srb
+        self.B = 0.5 * (B + B.T)
+
+
+# ----------------------------------------------------------------------------------------
+# Iteration table
+# ----------------------------------------------------------------------------------------
+
+_HEADER = (
+    f"{'iter':>4} {'objective':>14} {'inf_pr':>9} {'inf_du':>9} {'compl':>9} "
+    f"{'||d||':>9} {'alpha':>9} {'lg(dl)':>6} {'qp':>4} {'time[s]':>8}"
+)
+
+
+def _row(h: dict[str, Any]) -> str:
+    def e(v: Any) -> str:
+        return f"{v:9.2e}" if v is not None and np.isfinite(v) else f"{'-':>9}"
+
+    dl = h.get("delta")
+    lg = f"{math.log10(dl):6.1f}" if dl else f"{'-':>6}"
+    return (
+        f"{h['iter']:4d} {h['f']:14.7e} {e(h['inf_pr'])} {e(h['inf_du'])} {e(h['compl'])} "
+        f"{e(h.get('step'))} {e(h.get('alpha'))} {lg} {h.get('qp', '-'):>4} {h['time']:8.3f}"
+    )
+
+
+# ----------------------------------------------------------------------------------------
+# Public entry point
+# ----------------------------------------------------------------------------------------
+
+
+def _initial_multipliers(y0: Any, n: int, me: int, mi: int) -> tuple[Any, ...]:
+    ye, yi, z = np.zeros(me), np.zeros(mi), np.zeros(n)
+    pen = None
+    if y0 is None:
+        return ye, yi, z, pen
+    if isinstance(y0, SolveResult):
+        pen = y0.info.get("penalty")
+        y0 = y0.multipliers
+    parts = tuple(y0)
+    if len(parts) not in (2, 3):
+        raise ValueError("y0 must be (y_eq, y_in), (y_eq, y_in, z) or a SolveResult")
+    ye = np.asarray(parts[0], dtype=np.float64).reshape(-1)
+    yi = np.asarray(parts[1], dtype=np.float64).reshape(-1)
+    if ye.shape != (me,) or yi.shape != (mi,):
+        raise ValueError(f"y0 shapes {ye.shape}, {yi.shape} do not match ({me},), ({mi},)")
+    if len(parts) == 3 and parts[2] is not None:
+        z = np.asarray(parts[2], dtype=np.float64).reshape(-1)
+        if z.shape != (n,):
+            raise ValueError(f"y0 bound multipliers must have shape ({n},)")
+    if not _finite(ye, yi, z):
+        raise ValueError("y0 contains non-finite values")
+    return ye.copy(), yi.copy(), z.copy(), pen
+
+
+def solve(
+    nlp: NLP | CompiledNLP,
+    x0: Any,
+    params: Any = (),
+    options: SQPOptions | None = None,
+    y0: Any = None,
+) -> SolveResult:
+    r"""Solve an NLP with SQP (OSQP subproblems); see the module docstring for the method.
+
+    Args:
+        nlp: an :class:`NLP` (compiled on first use, cached per object) or a
+            :class:`CompiledNLP` from :func:`lpjax.solvers.nlp.compile_nlp`.
+        x0: starting point ``(n,)`` (projected into the bounds).
+        params: parameter pytree passed to f, c_eq, c_in (traced: new values do not
+            recompile).
+        options: :class:`SQPOptions`.
+        y0: initial multipliers for warm starts: ``(y_eq, y_in)``, ``(y_eq, y_in, z)``
+            with ``z = z_lb - z_ub``, or a previous :class:`SolveResult` (its merit
+            penalty is reused too). Signs follow
+            :math:`\nabla f = J_E^\top y_E + J_I^\top y_I + z`.
+
+    Returns:
+        :class:`SolveResult`. ``status`` is SOLVED only if the KKT tolerances hold at
+        the returned ``x``; otherwise ``x`` is the best iterate (``best_iterate``).
+    """
+    o = options if options is not None else SQPOptions()
+    t_compile = 0.0
+    if isinstance(nlp, CompiledNLP):
+        cnlp = nlp
+    elif isinstance(nlp, NLP):
+        t = time.perf_counter()
+        cnlp = compile_nlp(nlp, params, x0)
+        t_compile = time.perf_counter() - t
+    else:
+        raise ValueError("nlp must be an NLP or a CompiledNLP")
+    n = cnlp.n
+    x = np.asarray(x0, dtype=np.float64).reshape(-1)
+    if x.shape != (n,):
+        raise ValueError(f"x0 must have shape ({n},), got {np.shape(x0)}")
+    ye, yi, z, pen0 = _initial_multipliers(y0, n, cnlp.m_eq, cnlp.m_in)
+    t0 = time.perf_counter()
+    S = _SQP(cnlp, params, o, t0)
+    if pen0 is not None and np.isfinite(pen0):
+        S.penalty = max(S.penalty, float(pen0))
+    if y0 is not None:
+        S.penalty = max(
+            S.penalty, 1.25 * float(np.max(np.abs(np.concatenate([ye, yi])), initial=0.0))
+        )
+    history: list[dict[str, Any]] = []
+    best: dict[str, Any] | None = None
+
+    def finish(
+        status: Status,
+        detail: str,
+        k: int,
+        pt: _Point | None,
+        ye: np.ndarray,
+        yi: np.ndarray,
+        z: np.ndarray,
+        kkt: KKTResiduals | None,
+        use_best: bool,
+    ) -> SolveResult:
+        returned = "solution" if status is Status.SOLVED else "last"
+        best_it = k
+        if use_best and best is not None:
+            pt, ye, yi, z, kkt, best_it = (
+                best["pt"],
+                best["ye"],
+                best["yi"],
+                best["z"],
+                best["kkt"],
+                best["k"],
+            )
+            returned = "best"
+        if pt is None:  # failure before the first evaluation succeeded
+            xx = np.clip(np.where(np.isfinite(x), x, 0.0), cnlp.lb, cnlp.ub)
+            fv, ce, ci = np.nan, np.full(cnlp.m_eq, np.nan), np.full(cnlp.m_in, np.nan)
+            nan = float("nan")
+            kkt = KKTResiduals(nan, nan, nan, nan, 1.0, 1.0)
+        else:
+            xx, fv, ce, ci = pt.x, pt.f, pt.ce, pt.ci
+        assert kkt is not None
+        msg = status.message
+        if detail:
+            msg += f" {detail}"
+        if status is not Status.SOLVED:
+            if returned == "best":
+                msg += (
+                    f" Returning the best iterate (iteration {best_it}, KKT error "
+                    f"{kkt.error:.3e}), not a solution."
+                )
+            else:
+                msg += f" Returning the last iterate (iteration {best_it}), not a solution."
+        if o.verbose:
+            print(f"SQP: {status.name} after {k} iterations: {msg}")
+        info = dict(S.counts)
+        info["refined"] = S.qp.n_refined
+        info.update(
+            penalty=S.penalty,
+            delta=S.delta_last,
+            returned=returned,
+            elastic_penalty=S.rho_el,
+            compile_detail=dict(cnlp.compile_seconds),
+        )
+        return SolveResult(
+            x=np.array(xx),
+            f=float(fv),
+            y_eq=np.array(ye),
+            y_in=np.array(yi),
+            z_lb=np.maximum(z, 0.0),
+            z_ub=np.maximum(-z, 0.0),
+            c_eq=np.array(ce),
+            c_in=np.array(ci),
+            status=status,
+            message=msg,
+            iterations=k,
+            kkt=kkt,
+            solve_seconds=time.perf_counter() - t0,
+            compile_seconds=t_compile,
+            history=tuple(history),
+            best_iterate=returned == "best" and status is not Status.SOLVED,
+            best_iteration=best_it,
+            solver="sqp",
+            info=info,
+        )
+
+    # ---- starting point ----
+    if not np.all(np.isfinite(x)):
+        return finish(Status.NON_FINITE, "x0 contains NaN or inf.", 0, None, ye, yi, z, None, False)
+    x = np.clip(x, cnlp.lb, cnlp.ub)
+    pt = S.point(x)
+    if not (np.isfinite(pt.f) and _finite(pt.g, pt.ce, pt.ci, pt.je, pt.ji)):
+        bad = [
+            nm
+            for nm, v in (
+                ("f", pt.f),
+                ("grad f", pt.g),
+                ("c_eq", pt.ce),
+                ("c_in", pt.ci),
+                ("J_eq", pt.je),
+                ("J_in", pt.ji),
+            )
+            if not _finite(v)
+        ]
+        return finish(
+            Status.NON_FINITE,
+            f"At the starting point: {', '.join(bad)}.",
+            0,
+            None,
+            ye,
+            yi,
+            z,
+            None,
+            False,
+        )
+    if o.verbose:
+        print(
+            f"SQP on '{cnlp.nlp.name}': n={n}, m_eq={S.me}, m_in={S.mi}, "
+            f"hessian={o.hessian}, seeds={cnlp.n_seeds}"
+        )
+        print(_HEADER)
+
+    if y0 is None and o.ls_multipliers:
+        init = S.ls_multipliers(pt)
+        if init is not None:
+            ye, yi, z = init
+    k = 0
+    extra_delta = 0.0
+    tight_qp = False
+    retries = 0
+    last: dict[str, Any] = {"step": None, "alpha": None, "qp": "-", "delta": None}
+    while True:
+        kkt = S.kkt(pt, ye, yi, z)
+        if best is None or kkt.error < best["kkt"].error or not np.isfinite(best["kkt"].error):
+            best = {"pt": pt, "ye": ye, "yi": yi, "z": z, "kkt": kkt, "k": k}
+        if retries == 0:
+            h = {
+                "iter": k,
+                "f": pt.f,
+                "inf_pr": kkt.inf_pr,
+                "inf_du": kkt.inf_du,
+                "compl": kkt.compl,
+                "penalty": S.penalty,
+                "merit": pt.f + S.penalty * _viol(pt.ce, pt.ci),
+                "time": S.elapsed(),
+                **last,
+            }
+            history.append(h)
+            if o.verbose:
+                print(_row(h))
+        if kkt.satisfied(o.tol, S.cv_tol):
+            return finish(Status.SOLVED, "", k, pt, ye, yi, z, kkt, False)
+        if k >= o.max_iter:
+            return finish(
+                Status.MAX_ITERATIONS, f"({o.max_iter} iterations).", k, pt, ye, yi, z, kkt, True
+            )
+        if S.remaining() <= 0:
+            return finish(
+                Status.TIME_LIMIT,
+                f"({o.time_limit:g} s) at iteration {k}.",
+                k,
+                pt,
+                ye,
+                yi,
+                z,
+                kkt,
+                True,
+            )
+        Hd = None
+        delta = 0.0
+        try:
+            v0 = _viol(pt.ce, pt.ci)
+            pvals, delta, Hd = S.hessian_values(pt, ye, yi, z, extra_delta)
+            if S.prox > 0.0 and S.B is None:  # line-search-driven proximal term
+                pvals = pvals.copy()
+                pvals[S.h_diag] += S.prox
+                Hd = Hd + S.prox * (sp.identity(n, format="csc") if sp.issparse(Hd) else np.eye(n))
+                delta = delta + S.prox
+            eps = o.qp_eps_min if tight_qp else S.qp_eps(kkt)
+            s_u, s_p, _ = S.solve_qp(pt, pvals, Hd, eps)
+            if s_u is not None and S.huge_multipliers(pt, s_p if s_p is not None else s_u):
+                s_u = s_p = None  # nearly inconsistent linearisation (SNOPT's rule)
+            if s_u is None:  # primal infeasible linearisation -> elastic mode
+                chi = S.criticality(pt, v0) if v0 > S.cv_tol else math.inf
+                if chi <= o.infeasibility_tol * v0:
+                    return finish(
+                        Status.INFEASIBLE,
+                        f"At iteration {k} the linearised constraints are inconsistent and "
+                        f"the l1 violation {v0:.3e} cannot be reduced to first order "
+                        f"(decrease {chi:.2e} within a unit step).",
+                        k,
+                        pt,
+                        ye,
+                        yi,
+                        z,
+                        kkt,
+                        False,
+                    )
+                s_u = S.solve_elastic(pt, pvals, Hd, eps, v0, chi)
+                s_p = None
+            # KKT test at the current point with the new multipliers
+            for cand in (s_p, s_u):
+                if cand is None:
+                    continue
+                kkt_new = S.kkt(pt, cand.ye, cand.yi, cand.z)
+                if kkt_new.satisfied(o.tol, S.cv_tol):
+                    history[-1].update(inf_du=kkt_new.inf_du, compl=kkt_new.compl)
+                    return finish(
+                        Status.SOLVED, "", k, pt, cand.ye, cand.yi, cand.z, kkt_new, False
+                    )
+            # polished step first (full Armijo line search), else the unpolished one
+            res = None
+            for cand in (s_p, s_u):
+                if cand is None:
+                    continue
+                pen_before = S.penalty
+                full_only = cand.kind == "pol"  # polished: accepted only at the full step
+                res = S.line_search(pt, cand, v0, pvals, Hd, eps, full_only)
+                if res is not None:
+                    if cand.kind == "pol":
+                        S.counts["polished"] += 1
+                    break
+                S.penalty = pen_before
+            if res is None or (res[0] < 1e-3 and v0 > S.cv_tol):
+                chi = S.criticality(pt, v0) if v0 > S.cv_tol else math.inf
+                if chi <= o.infeasibility_tol * v0:
+                    return finish(
+                        Status.INFEASIBLE,
+                        f"At iteration {k} the l1 violation {v0:.3e} cannot be reduced to "
+                        f"first order (decrease {chi:.2e} within a unit step).",
+                        k,
+                        pt,
+                        ye,
+                        yi,
+                        z,
+                        kkt,
+                        False,
+                    )
+            if res is None:
+                # retries without moving: exact QP, then (temporarily) more regularisation
+                if retries < 4:
+                    retries += 1
+                    if not tight_qp:
+                        tight_qp = True
+                    elif S.B is not None:
+                        S.B = np.eye(n)
+                    else:
+                        scale = S.h_scale
+                        extra_delta = max(10.0 * max(delta, extra_delta), 1e-4 * scale)
+                    continue
+                raise _Failure(
+                    Status.LINE_SEARCH_FAILURE,
+                    f"At iteration {k} no step decreased the merit function.",
+                )
+            alpha, xn, _, _, _, st = res
+            new = S.point(xn)
+            if not (np.isfinite(new.f) and _finite(new.g, new.ce, new.ci, new.je, new.ji)):
+                raise _Failure(
+                    Status.NON_FINITE,
+                    f"At iteration {k + 1} the gradient or a Jacobian is not finite.",
+                )
+            ls = None
+            if o.multiplier_step == "auto" and delta > 0:
+                # the shift contaminates the QP multipliers by O(delta * d): use
+                # least-squares multipliers on the QP's active set at the new point
+                ls = S.ls_multipliers(new, st, cap=math.inf)
+            if ls is not None:
+                ye, yi, z = ls
+            else:  # "full" (alpha = 1) or "alpha": y + alpha (y_qp - y) (SNOPT-style)
+                am = alpha if o.multiplier_step == "alpha" else 1.0
+                ye = ye + am * (st.ye - ye)
+                yi = yi + am * (st.yi - yi)
+                z = z + am * (st.z - z)
+            if S.B is not None:
+                S.bfgs_update(pt, new, ye, yi)
+            last = {
+                "step": float(np.max(np.abs(xn - pt.x))),
+                "alpha": alpha,
+                "qp": st.kind,
+                "delta": delta if delta > 0 else None,
+                "rho_aug": S.aug["rho"] if S.aug else None,
+                "qp_iter": S.counts["qp_iter"],
+            }
+            if o.proximal and S.B is None:
+                scale = S.h_scale
+                if alpha < 0.1:
+                    S.prox = min(max(4.0 * S.prox, 1e-4 * scale), 1e2 * scale)
+                elif alpha == 1.0:
+                    S.prox = S.prox / 4.0 if S.prox > 1e-8 * scale else 0.0
+            pt = new
+            k += 1
+            extra_delta = 0.0
+            tight_qp = False
+            retries = 0
+        except _Failure as e:
+            if e.retry and retries < 4 and S.remaining() > 0:
+                retries += 1
+                scale = S.h_scale
+                extra_delta = max(10.0 * max(delta, extra_delta), 1e-4 * scale)
+                if S.B is not None:
+                    S.B = np.eye(n)
+                continue
+            detail = (
+                e.detail
+                if e.detail.startswith("At iteration")
+                else (f"At iteration {k}: {e.detail}.")
+            )
+            return finish(e.status, detail, k, pt, ye, yi, z, kkt, True)

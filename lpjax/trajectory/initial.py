@@ -1,0 +1,324 @@
+r"""Initial guesses for the planning NLP, without help from the user.
+
+1. **Straight line** (:meth:`Transcription.straight_line`): position linear, quaternion
+   slerp, curvature linear. It usually runs *through* the obstacle; for the paper's
+   scenarios it passes through the obstacle's centre, where every local penalty is
+   symmetric: a penalty method started there has no preferred side to leave by.
+2. **Detour candidates** (:func:`detour_candidates`): for every obstacle the straight
+   line hits, the line is bent around it along each of the obstacle's axes (both signs,
+   made orthogonal to the start-goal direction) by the obstacle's extent in that
+   direction plus the robot's bounding radius. The straight line is kept as a candidate.
+3. **Penalty phase** (:func:`penalty_phase`, optax Adam on the interior control points,
+   all candidates at once with ``jax.vmap``):
+
+   .. math::
+
+       J = \text{cost} + w_{lat}\, \overline{|lat|^2} + w_q\, \overline{(|q|^2 - 1)^2}
+           + w_c\, \overline{\textstyle\sum_k \max(0,\, 1 + m - N_o(w_k))^2},
+
+   the last summed over robot *surface samples* ``v_k`` (a coarse grid of the robot's Lp
+   surface, bent with the sampled curvature) at the nodes and the midpoints between
+   them (and averaged over those poses), with ``w_k`` their obstacle-frame images and ``N_o`` the obstacle's Lp norm: the
+   Lp margin of every penetrating surface point. It is a cheap, smooth upper-bound
+   relative of the clearance (min over the body) that gives a gradient to every point
+   inside the obstacle, also where the robot swallows the obstacle's centre (there the
+   clearance is 0 with zero gradient). Curvature control points are projected onto
+   their bounds after every step. The candidate with the smallest :math:`J` wins.
+4. **Closest points and multipliers** (:func:`closest_points`) from
+   :func:`lpjax.collision.clearance.clearance` at the nodes, so that the NLP starts
+   with auxiliary variables consistent with the poses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .. import _config  # noqa: F401  (x64)
+from .._pytree import build
+from ..geometry.bent import bend
+from ..geometry.lp import lp_norm
+from ..se3 import Pose, quat_conjugate, quat_normalize, quat_rotate
+from .transcription import SplineGuess, Transcription
+
+Array = jax.Array
+
+__all__ = [
+    "PenaltyOptions",
+    "closest_points",
+    "detour_candidates",
+    "penalty_phase",
+    "surface_margins",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class PenaltyOptions:
+    """Settings of the penalty phase (defaults in brackets).
+
+    Attributes:
+        steps: Adam iterations [250].
+        learning_rate: Adam step, relative to the start-goal distance [0.004].
+        collision_weight: weight of the squared surface-sample deficits (summed per
+            pose, averaged over the poses) [1000].
+        lateral_weight: weight of the mean squared (scaled) lateral velocity [100].
+        quaternion_weight: weight of the mean (|q|^2 - 1)^2 [10].
+        margin: target obstacle norm 1 + margin at the surface samples [0.05].
+        surface_grid: grid points per face edge of the robot surface samples [6].
+    """
+
+    steps: int = 250
+    learning_rate: float = 0.004
+    collision_weight: float = 1000.0
+    lateral_weight: float = 100.0
+    quaternion_weight: float = 10.0
+    margin: float = 0.05
+    surface_grid: int = 6
+
+
+def _unit_surface(n: int, p: float) -> np.ndarray:
+    """Samples of the unit-weight Lp surface (6 n^2, 3): a cube grid projected radially."""
+    s = np.linspace(-1.0, 1.0, n)
+    a, b = np.meshgrid(s, s, indexing="ij")
+    pts = []
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            q = np.empty((n * n, 3))
+            others = [i for i in range(3) if i != axis]
+            q[:, axis] = sign
+            q[:, others[0]] = a.ravel()
+            q[:, others[1]] = b.ravel()
+            pts.append(q)
+    u = np.unique(np.concatenate(pts), axis=0)
+    return u / (np.sum(np.abs(u) ** p, axis=1) ** (1.0 / p))[:, None]
+
+
+def surface_margins(tr: Transcription, states: Array, p: Any, grid: int = 6) -> Array:
+    """Obstacle norms N_o(w_k) of robot surface samples at poses ``states`` (K, 8).
+
+    ``states`` = (position, quaternion (unnormalised), curvature) per sample. Returns
+    (K, M, S): for every pose, obstacle and surface sample. Values < 1 are inside the
+    obstacle's Lp model.
+    """
+    p = jnp.asarray(p, dtype=jnp.float64)
+    rs = tr.scenario.robot.shape
+    unit = jnp.asarray(_unit_surface(grid, 8.0))  # a rounded cube: samples only
+    robot = tr.robot_shape(0.0, jnp.minimum(p, rs.p))
+    u = unit * robot.half_lengths  # (S, 3) unbent body-frame samples
+    obstacles = [tr.obstacle(j, jnp.minimum(p, tr._obs[j]["p"])) for j in range(tr.n_obs)]
+
+    def one(state: Array) -> Array:
+        q = quat_normalize(state[3:7])
+        v = jax.vmap(lambda ui: bend(ui, state[7]))(u) if tr.bendable else u
+        world = jax.vmap(lambda vi: quat_rotate(q, vi))(v) + state[:3]
+        out = []
+        for obs, opose in obstacles:
+            qc = quat_conjugate(opose.quaternion)
+            w = jax.vmap(lambda d, qc=qc: quat_rotate(qc, d))(world - opose.position)
+            out.append(lp_norm(w, jnp.broadcast_to(obs.half_lengths, w.shape), obs.p))
+        return jnp.stack(out)
+
+    return jax.vmap(one)(states)
+
+
+def _sample_states(tr: Transcription, x: Array, b0: Any) -> Array:
+    u = tr.unpack(x)
+    return jnp.concatenate(
+        [b0.evaluate(u["P"]), b0.evaluate(u["Q"]), b0.evaluate(u["K"])[:, None]], axis=1
+    )
+
+
+def detour_candidates(tr: Transcription, p: float, grid: int = 6) -> list[SplineGuess]:
+    """The straight line and the detours around each obstacle it hits (module doc)."""
+    line = tr.straight_line()
+    x = tr.pack(line, np.zeros((tr.n_nodes, tr.n_obs, 3)))
+    tau = np.linspace(0.0, 1.0, 4 * tr.n_nodes)
+    st = _sample_states(tr, jnp.asarray(x), tr.spline.basis(tau, 0))
+    hit = np.min(np.asarray(surface_margins(tr, st, p, grid)), axis=(0, 2)) < 1.0
+    cands = [line]
+    d_line = tr.p_goal - tr.p_start
+    length = np.linalg.norm(d_line)
+    e = d_line / length if length > 0 else np.array([1.0, 0.0, 0.0])
+    g = tr.spline.greville()
+    rs = tr.scenario.robot.shape
+    r_robot = float(np.linalg.norm(rs.effective_half_lengths()))
+    for j, o in enumerate(tr.scenario.obstacles):
+        if not hit[j]:
+            continue
+        pose = o.pose.build()
+        R = np.asarray(pose.rotation_matrix())
+        hl = np.asarray(o.shape.effective_half_lengths(), dtype=np.float64)
+        centre = np.asarray(pose.position)
+        # where along the line the obstacle is closest
+        ts = float(np.clip((centre - tr.p_start) @ e / max(length, 1e-12), 0.05, 0.95))
+        off = centre - (tr.p_start + ts * d_line)
+        bump = np.where(
+            g <= ts, np.sin(0.5 * np.pi * g / ts), np.sin(0.5 * np.pi * (1.0 - g) / (1.0 - ts))
+        )
+        for k in range(3):
+            for sgn in (1.0, -1.0):
+                d = sgn * R[:, k]
+                d = d - e * (d @ e)
+                nd = np.linalg.norm(d)
+                if nd < 1e-6:
+                    continue
+                d /= nd
+                reach = float(np.sum(hl * np.abs(R.T @ d))) + r_robot + float(off @ d)
+                P = line.position.copy()
+                P[1:-1] += bump[1:-1, None] * (max(reach, 0.0) * d)[None]
+                cands.append(SplineGuess(P, line.quaternion.copy(), line.curvature.copy()))
+    return cands
+
+
+def _spline_part(tr: Transcription, x: np.ndarray) -> np.ndarray:
+    return x[: tr.layout.slices["v"].start]
+
+
+def penalty_phase(
+    tr: Transcription,
+    guesses: list[SplineGuess],
+    p: float,
+    options: PenaltyOptions | None = None,
+) -> tuple[SplineGuess, dict[str, Any]]:
+    """Run the penalty phase on every guess (batched) and return the best one.
+
+    Returns:
+        ``(guess, info)``; ``info`` has the per-candidate objectives, the smallest
+        surface-sample obstacle norm of the winner (``min_margin``), the index of the
+        winner, the compile and run times.
+    """
+    o = options if options is not None else PenaltyOptions()
+    lay = tr.layout
+    n_s = lay.slices["v"].start
+    xs = [tr.pack(gs, np.zeros((tr.n_nodes, tr.n_obs, 3)), s=1.0) for gs in guesses]
+    Z = jnp.asarray(np.stack([_spline_part(tr, x) for x in xs]))
+    lo = np.full(n_s, -np.inf)
+    hi = np.full(n_s, np.inf)
+    if lay.bendable:
+        assert tr.kappa_bound is not None
+        lo[lay.slices["kappa"]], hi[lay.slices["kappa"]] = tr.kappa_bound
+    key = ("penalty", Z.shape, o)
+    cache = tr.__dict__.setdefault("_jit_cache", {})
+    t0 = time.perf_counter()
+    pj = jnp.asarray(float(p))
+    if key not in cache:
+        run = _penalty_runner(tr, o, jnp.asarray(xs[0]), n_s, lo, hi)
+        cache[key] = run.lower(Z, pj).compile()
+    run = cache[key]
+    t1 = time.perf_counter()
+    Zf, J, cmin = run(Z, pj)
+    J = np.asarray(J)
+    J = np.where(np.isfinite(J), J, np.inf)
+    best = int(np.argmin(J))
+    x = np.asarray(xs[0]).copy()
+    x[:n_s] = np.asarray(Zf[best])
+    info = {
+        "objectives": J.tolist(),
+        "best": best,
+        "min_margin": float(np.asarray(cmin)[best]),
+        "compile_seconds": t1 - t0,
+        "seconds": time.perf_counter() - t1,
+        "candidates": len(guesses),
+    }
+    return tr.guess_from_x(x), info
+
+
+def _penalty_runner(
+    tr: Transcription,
+    o: PenaltyOptions,
+    x_full: Array,
+    n_s: int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+) -> Any:
+    tau = np.linspace(0.0, 1.0, 2 * tr.n_nodes - 1)  # nodes and midpoints
+    b0 = tr.spline.basis(tau, 0)
+    w_lat, w_q, w_c, m = o.lateral_weight, o.quaternion_weight, o.collision_weight, o.margin
+    opt = optax.adam(o.learning_rate * tr.L_ref)
+    lo_j, hi_j = jnp.asarray(lo), jnp.asarray(hi)
+    prm = tr.default_params()  # the cost terms do not depend on p
+
+    def objective(z: Array, p: Array) -> tuple[Array, Array]:
+        x = x_full.at[:n_s].set(z)
+        cost = sum(tr.objective_terms(x, prm).values())
+        nodes = tr.node_states(tr.unpack(x))
+        lat = tr._kinematics(nodes)
+        qq = jnp.sum(nodes["q"] ** 2, axis=-1) - 1.0
+        c = surface_margins(tr, _sample_states(tr, x, b0), p, o.surface_grid)
+        # per pose, the sum over samples and obstacles (a mean would dilute a few
+        # penetrating samples); then the mean over the poses
+        pen = jnp.mean(jnp.sum(jax.nn.relu(1.0 + m - c) ** 2, axis=(1, 2)))
+        return cost + w_lat * jnp.mean(lat**2) + w_q * jnp.mean(qq**2) + w_c * pen, jnp.min(c)
+
+    @jax.jit
+    def run(Z: Array, p: Array) -> tuple[Array, Array, Array]:
+        vg = jax.vmap(jax.value_and_grad(lambda z: objective(z, p)[0]))
+
+        def body(carry: Any, _: Any) -> Any:
+            z, st = carry
+            _, gr = vg(z)
+            upd, st = opt.update(gr, st, z)
+            z = jnp.clip(optax.apply_updates(z, upd), lo_j, hi_j)
+            return (z, st), None
+
+        (z, _), _ = jax.lax.scan(body, (Z, opt.init(Z)), None, length=o.steps)
+        J, cmin = jax.vmap(lambda zz: objective(zz, p))(z)
+        return z, J, cmin
+
+    return run
+
+
+def closest_points(
+    tr: Transcription, guess: SplineGuess, p: float, cl: dict[str, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Auxiliary closest points (N, M, 3) and multipliers (N, M) at the nodes.
+
+    Args:
+        tr: the transcription.
+        guess: the path.
+        p: exponent of the models.
+        cl: :func:`lpjax.collision.clearance.clearance` results at the nodes
+            (``point`` (N, M, 3), ``multiplier`` (N, M)).
+
+    Where the solver reports containment (an obstacle centre inside the robot) or its
+    guard (point at the robot centre), the point is replaced by the robot surface point
+    towards the obstacle's centre, and the multiplier by the least-squares value of the
+    stationarity equation, floored at a small positive number.
+    """
+    s = tr.sample(guess, tr.tau)
+    V = np.array(cl["point"], dtype=np.float64)
+    L = np.array(cl["multiplier"], dtype=np.float64)
+    pr = jnp.asarray(min(p, tr.scenario.robot.shape.p))
+    for j in range(tr.n_obs):
+        obs, opose = tr.obstacle(j, jnp.asarray(min(p, tr._obs[j]["p"])))
+        for i in range(tr.n_nodes):
+            rob = tr.robot_shape(float(s["curvature"][i]) if tr.bendable else 0.0, pr)
+            f = float(rob.level(jnp.asarray(V[i, j])))
+            if np.isfinite(f) and abs(f - 1.0) <= 1e-6 and L[i, j] > 0:
+                continue
+            pose = build(
+                Pose,
+                position=jnp.asarray(s["position"][i]),
+                quaternion=jnp.asarray(s["quaternion"][i]),
+            )
+            c_o = np.asarray(pose.apply_inverse(opose.position))
+            if np.linalg.norm(c_o) < 1e-9:
+                c_o = np.array([1.0, 0.0, 0.0])
+            vi = c_o
+            for _ in range(30):  # radial scaling onto F = 1 (exact at once for a Cuboid)
+                fv = float(rob.level(jnp.asarray(vi)))
+                if abs(fv - 1.0) < 1e-12:
+                    break
+                vi = vi / fv
+            gf = np.asarray(rob.grad(jnp.asarray(vi)))
+            w = opose.apply_inverse(pose.apply(jnp.asarray(vi)))
+            n = np.asarray(pose.rotate_inverse(opose.rotate(obs.grad(w))))
+            V[i, j] = vi
+            L[i, j] = -float(n @ gf) / max(float(gf @ gf), 1e-300)
+    return V, np.maximum(L, 1e-3)

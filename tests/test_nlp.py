@@ -1,0 +1,208 @@
+"""Tests of the NLP container and the sparse derivative pipeline (lpjax.solvers.nlp).
+
+Every derivative is checked against an independent reference: dense ``jax.jacfwd`` /
+``jax.hessian`` and central finite differences of the Lagrangian gradient.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from lpjax.solvers import NLP, Status, compile_nlp, detect_sparsity, kkt_residuals
+
+N = 40  # banded test problem: N points + one global variable (like a free final time)
+
+
+def _banded_f(x, p):
+    u, t = x[:-1], x[-1]
+    return jnp.sum((u[1:] - u[:-1]) ** 2) * t + p["w"] * jnp.sum(jnp.cos(u)) + t**2
+
+
+def _banded_eq(x, p):
+    u, t = x[:-1], x[-1]
+    return u[2:] - 2.0 * u[1:-1] + u[:-2] - p["w"] * t * jnp.sin(u[1:-1])
+
+
+def _banded_in(x, p):
+    u = x[:-1]
+    return jnp.concatenate([u[1:] * u[:-1] + 1.0, jnp.stack([4.0 - u[0] ** 2])])
+
+
+def _banded_nlp(**kw):
+    return NLP(_banded_f, N + 1, _banded_eq, _banded_in, lb=-3.0, ub=3.0, name="banded", **kw)
+
+
+PARAMS = {"w": 0.7}
+
+
+@pytest.fixture(scope="module")
+def banded():
+    nlp = _banded_nlp()
+    rng = np.random.default_rng(0)
+    x0 = rng.uniform(-1, 1, N + 1)
+    return nlp, compile_nlp(nlp, PARAMS, x0)
+
+
+def _lagrangian(x, ye, yi, sigma, p):
+    return sigma * _banded_f(x, p) - ye @ _banded_eq(x, p) - yi @ _banded_in(x, p)
+
+
+def test_compressed_jacobians_equal_dense_jacfwd(banded):
+    _, c = banded
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        x = rng.uniform(-2, 2, N + 1)
+        je, ji = c.jacobians(x, {"w": 0.3})
+        assert sp.isspmatrix_csc(je) and sp.isspmatrix_csc(ji)
+        dense_e = np.asarray(jax.jacfwd(_banded_eq)(jnp.asarray(x), {"w": 0.3}))
+        dense_i = np.asarray(jax.jacfwd(_banded_in)(jnp.asarray(x), {"w": 0.3}))
+        np.testing.assert_allclose(je.toarray(), dense_e, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(ji.toarray(), dense_i, rtol=0, atol=1e-13)
+    # banded structure: the number of directional derivatives does not grow with N
+    assert c.n_seeds["jac_eq"] <= 5
+    assert c.n_seeds["jac_in"] <= 4
+    # the dense column of the global variable is in the detected pattern
+    assert c.jac_eq_pattern[:, N].nnz == N - 2
+
+
+def test_hessian_is_exact_with_dense_row_and_column(banded):
+    _, c = banded
+    rng = np.random.default_rng(2)
+    x = rng.uniform(-2, 2, N + 1)
+    ye = rng.standard_normal(c.m_eq)
+    yi = rng.uniform(0, 1, c.m_in)
+    h = c.hess_lag(x, ye, yi, {"w": 0.3}, obj_factor=1.7).toarray()
+    ref = np.asarray(jax.hessian(_lagrangian)(jnp.asarray(x), ye, yi, 1.7, {"w": 0.3}))
+    np.testing.assert_allclose(h, ref, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(h, h.T)
+    upper = c.hess_lag(x, ye, yi, {"w": 0.3}, obj_factor=1.7, triangle="upper")
+    assert sp.tril(upper, k=-1).nnz == 0
+    # symmetric grouping: the dense row/column does not force N separate seeds
+    assert c.n_seeds["hess"] <= 6
+
+
+def test_hessian_matches_finite_differences_of_lagrangian_gradient(banded):
+    _, c = banded
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-2, 2, N + 1)
+    ye = rng.standard_normal(c.m_eq)
+    yi = rng.uniform(0, 1, c.m_in)
+    prm = {"w": 0.3}
+    h = c.hess_lag(x, ye, yi, prm).toarray()
+
+    def grad_l(xx):
+        je, ji = c.jacobians(xx, prm)
+        return c.gradient(xx, prm) - je.T @ ye - ji.T @ yi
+
+    assert np.allclose(grad_l(x), c.lagrangian_gradient(x, ye, yi, prm))
+    eps = 1e-6
+    fd = np.empty_like(h)
+    for j in range(N + 1):
+        e = np.zeros(N + 1)
+        e[j] = eps
+        fd[:, j] = (grad_l(x + e) - grad_l(x - e)) / (2 * eps)
+    np.testing.assert_allclose(h, fd, rtol=0, atol=1e-6 * max(1.0, np.abs(h).max()))
+
+
+def test_reverse_mode_is_used_for_dense_rows():
+    n = 30
+
+    def c_in(x, p):  # one dense row (a sum) on top of a diagonal block
+        return jnp.concatenate([x**2 - 1.0, jnp.stack([jnp.sum(jnp.sin(x))])])
+
+    nlp = NLP(lambda x, p: jnp.sum(x**2), n, c_in=c_in)
+    c = compile_nlp(nlp, (), np.ones(n))
+    assert c.jac_modes["jac_in"] == "rev"
+    assert c.n_seeds["jac_in"] == 2
+    x = np.linspace(-1, 1, n)
+    _, ji = c.jacobians(x)
+    np.testing.assert_allclose(ji.toarray(), np.asarray(jax.jacfwd(c_in)(x, ())), atol=1e-14)
+
+
+def test_given_patterns_bool_and_scipy(banded):
+    nlp0, c0 = banded
+    pat_e = c0.jac_eq_pattern.toarray()
+    pat_i = sp.coo_matrix(c0.jac_in_pattern)  # any scipy format
+    nlp = _banded_nlp(jac_sparsity_eq=pat_e, jac_sparsity_in=pat_i, hess_sparsity="dense")
+    c = compile_nlp(nlp, PARAMS, cache=False)
+    assert c.compile_seconds["sparsity_detection"] < c0.compile_seconds["sparsity_detection"] + 1
+    x = np.random.default_rng(4).uniform(-2, 2, N + 1)
+    for a, b in zip(c.jacobians(x, PARAMS), c0.jacobians(x, PARAMS), strict=True):
+        np.testing.assert_allclose(a.toarray(), b.toarray(), atol=1e-14)
+    ye, yi = np.ones(c.m_eq), np.ones(c.m_in)
+    np.testing.assert_allclose(
+        c.hess_lag(x, ye, yi, PARAMS).toarray(),
+        c0.hess_lag(x, ye, yi, PARAMS).toarray(),
+        atol=1e-12,
+    )
+    assert c.n_seeds["hess"] == N + 1  # "dense": no compression
+    with pytest.raises(ValueError, match="shape"):
+        compile_nlp(_banded_nlp(jac_sparsity_eq=np.ones((3, 3))), PARAMS, cache=False)
+    with pytest.raises(ValueError, match="sparsity"):
+        compile_nlp(_banded_nlp(jac_sparsity_eq="banded"), PARAMS, cache=False)
+
+
+def test_detection_takes_union_over_random_points():
+    # at x_ref = 0 the derivative of x0*x1 w.r.t. either variable vanishes
+    pat = detect_sparsity(lambda x, p: jnp.stack([x[0] * x[1], x[2] ** 3]), 3, x_ref=np.zeros(3))
+    np.testing.assert_array_equal(pat.toarray(), [[1, 1, 0], [0, 0, 1]])
+    hpat = detect_sparsity(lambda x, p: x[0] * x[1] + x[2] ** 4, 3, kind="hessian")
+    np.testing.assert_array_equal(hpat.toarray(), [[1, 1, 0], [1, 1, 0], [0, 0, 1]])
+
+
+def test_params_do_not_retrace(banded):
+    traces = {"f": 0}
+
+    def f(x, p):
+        traces["f"] += 1  # Python side effect: runs only while tracing
+        return p["a"] * jnp.sum(x**2) + p["b"][0] * x[0]
+
+    nlp = NLP(f, 3, c_eq=lambda x, p: jnp.stack([x[0] + p["a"] * x[1]]))
+    c = compile_nlp(nlp, {"a": 1.0, "b": np.array([2.0])})
+    after_compile = (traces["f"], dict(c.trace_counts))
+    x = np.array([0.1, 0.2, 0.3])
+    vals = []
+    for a in (0.5, np.float64(2.0), jnp.asarray(3.0)):
+        p = {"a": a, "b": jnp.array([float(a)])}
+        vals.append(c.objective(x, p))
+        c.gradient(x, p)
+        c.jacobians(x, p)
+        c.hess_lag(x, np.ones(1), np.zeros(0), p)
+    assert (traces["f"], dict(c.trace_counts)) == after_compile
+    np.testing.assert_allclose(vals, [0.5 * 0.14 + 0.05, 2 * 0.14 + 0.2, 3 * 0.14 + 0.3])
+
+
+def test_compile_report_and_validation(banded):
+    _, c = banded
+    for key in ("fc", "derivs", "hess", "sparsity_detection", "total"):
+        assert c.compile_seconds[key] >= 0.0
+    assert c.compile_seconds["total"] >= c.compile_seconds["fc"]
+    assert compile_nlp(banded[0], PARAMS) is c  # cached per NLP object
+    with pytest.raises(ValueError, match="lb > ub"):
+        NLP(_banded_f, N + 1, lb=1.0, ub=0.0)
+    with pytest.raises(ValueError, match="shape"):
+        NLP(_banded_f, N + 1, lb=np.zeros(3))
+    with pytest.raises(ValueError, match="scalar"):
+        compile_nlp(NLP(lambda x, p: x, 2), cache=False)
+    with pytest.raises(ValueError, match="1-D"):
+        compile_nlp(NLP(lambda x, p: x[0], 2, c_eq=lambda x, p: jnp.outer(x, x)), cache=False)
+
+
+def test_kkt_residuals_sign_convention():
+    # min x0 + x1 s.t. x0^2 + x1^2 - 2 >= 0 is unbounded; use c_in = 2 - |x|^2 >= 0:
+    # optimum (-1, -1), grad f = (1, 1) = y * grad c = y * (2, 2)  =>  y = 1/2 >= 0
+    nlp = NLP(lambda x, p: x[0] + x[1], 2, c_in=lambda x, p: jnp.stack([2.0 - x @ x]))
+    c = compile_nlp(nlp)
+    x = np.array([-1.0, -1.0])
+    g = c.gradient(x)
+    je, ji = c.jacobians(x)
+    ce, ci = c.constraints(x)
+    k = kkt_residuals(x, g, je, ji, ce, ci, np.zeros(0), np.array([0.5]), np.zeros(2), c.lb, c.ub)
+    assert k.satisfied(1e-12)
+    bad = kkt_residuals(
+        x, g, je, ji, ce, ci, np.zeros(0), np.array([-0.5]), np.zeros(2), c.lb, c.ub
+    )
+    assert not bad.satisfied(1e-3)  # wrong sign: dual infeasible
+    assert all(s.message for s in Status)

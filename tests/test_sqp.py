@@ -1,0 +1,383 @@
+"""Tests of the SQP solver (lpjax.solvers.sqp) and the IPOPT reference (lpjax.solvers.ipopt).
+
+Known answers are independent of this code: the Hock-Schittkowski optima from
+W. Hock, K. Schittkowski, *Test Examples for Nonlinear Programming Codes* (1981)
+(HS6, HS7, HS35 and HS76 in closed form; HS71 to the report's 8 digits), and
+problems constructed so that the solution is known analytically.
+"""
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from lpjax.solvers import (
+    NLP,
+    IpoptOptions,
+    SQPOptions,
+    Status,
+    compile_nlp,
+    solve,
+    solve_ipopt,
+)
+
+# ------------------------------------------------------------------ Hock-Schittkowski
+
+
+def _hs6():
+    nlp = NLP(
+        lambda x, p: (1.0 - x[0]) ** 2,
+        2,
+        c_eq=lambda x, p: jnp.stack([10.0 * (x[1] - x[0] ** 2)]),
+        name="hs6",
+    )
+    return nlp, [-1.2, 1.0], [1.0, 1.0], 0.0
+
+
+def _hs7():
+    nlp = NLP(
+        lambda x, p: jnp.log(1.0 + x[0] ** 2) - x[1],
+        2,
+        c_eq=lambda x, p: jnp.stack([(1.0 + x[0] ** 2) ** 2 + x[1] ** 2 - 4.0]),
+        name="hs7",
+    )
+    return nlp, [2.0, 2.0], [0.0, np.sqrt(3.0)], -np.sqrt(3.0)
+
+
+def _hs71():
+    nlp = NLP(
+        lambda x, p: x[0] * x[3] * (x[0] + x[1] + x[2]) + x[2],
+        4,
+        c_eq=lambda x, p: jnp.stack([x @ x - 40.0]),
+        c_in=lambda x, p: jnp.stack([jnp.prod(x) - 25.0]),
+        lb=1.0,
+        ub=5.0,
+        name="hs71",
+    )
+    return nlp, [1.0, 5.0, 5.0, 1.0], [1.0, 4.7429994, 3.8211503, 1.3794082], 17.0140173
+
+
+def _hs35():
+    def f(x, p):
+        return (
+            9.0
+            - 8.0 * x[0]
+            - 6.0 * x[1]
+            - 4.0 * x[2]
+            + 2.0 * x[0] ** 2
+            + 2.0 * x[1] ** 2
+            + x[2] ** 2
+            + 2.0 * x[0] * x[1]
+            + 2.0 * x[0] * x[2]
+        )
+
+    nlp = NLP(
+        f, 3, c_in=lambda x, p: jnp.stack([3.0 - x[0] - x[1] - 2.0 * x[2]]), lb=0.0, name="hs35"
+    )
+    return nlp, [0.5, 0.5, 0.5], [4 / 3, 7 / 9, 4 / 9], 1 / 9
+
+
+def _hs76():
+    def f(x, p):
+        return (
+            x[0] ** 2
+            + 0.5 * x[1] ** 2
+            + x[2] ** 2
+            + 0.5 * x[3] ** 2
+            - x[0] * x[2]
+            + x[2] * x[3]
+            - x[0]
+            - 3.0 * x[1]
+            + x[2]
+            - x[3]
+        )
+
+    def c_in(x, p):
+        return jnp.stack(
+            [
+                5.0 - x[0] - 2.0 * x[1] - x[2] - x[3],
+                4.0 - 3.0 * x[0] - x[1] - 2.0 * x[2] + x[3],
+                x[1] + 4.0 * x[2] - 1.5,
+            ]
+        )
+
+    nlp = NLP(f, 4, c_in=c_in, lb=0.0, name="hs76")
+    return nlp, [0.5] * 4, [3 / 11, 23 / 11, 0.0, 6 / 11], -103 / 22
+
+
+_HS = {"hs6": _hs6(), "hs7": _hs7(), "hs71": _hs71(), "hs35": _hs35(), "hs76": _hs76()}
+_X_TOL = {"hs71": 1e-6}  # the report gives HS71's x* to 8 significant digits
+
+
+@pytest.mark.parametrize("hessian", ["exact", "bfgs"])
+@pytest.mark.parametrize("name", list(_HS))
+def test_hock_schittkowski_sqp(name, hessian):
+    nlp, x0, xs, fs = _HS[name]
+    r = solve(nlp, np.array(x0), options=SQPOptions(hessian=hessian))
+    assert r.status is Status.SOLVED, r.message
+    assert r.success and not r.best_iterate
+    np.testing.assert_allclose(r.x, xs, rtol=0, atol=_X_TOL.get(name, 1e-6))
+    assert abs(r.f - fs) <= 1e-6
+    # SOLVED means the KKT conditions really hold at the returned point
+    assert r.kkt.satisfied(1e-6)
+    assert np.all(r.x >= nlp.lb) and np.all(r.x <= nlp.ub)
+    assert np.all(np.abs(r.c_eq) <= 1e-6) and np.all(r.c_in >= -1e-6)
+    assert np.all(r.y_in >= 0) and np.all(r.z_lb >= 0) and np.all(r.z_ub >= 0)
+    assert r.iterations == len(r.history) - 1 and r.solver == "sqp"
+
+
+@pytest.mark.parametrize(
+    "opts",
+    [
+        {"convexify": "eigen"},
+        {"augment": False},
+        {"penalty_update": "monotone"},
+        {"multiplier_step": "full"},
+        {"multiplier_step": "alpha"},
+        {"polish": False, "qp_eps_min": 1e-9},
+        {"second_order_correction": False},
+        {"ls_multipliers": False},
+    ],
+    ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()),
+)
+@pytest.mark.parametrize("name", ["hs7", "hs71", "hs76"])
+def test_option_variants_reach_the_same_optimum(name, opts):
+    nlp, x0, xs, fs = _HS[name]
+    r = solve(nlp, np.array(x0), options=SQPOptions(**opts))
+    assert r.status is Status.SOLVED, r.message
+    np.testing.assert_allclose(r.x, xs, rtol=0, atol=_X_TOL.get(name, 1e-6))
+    assert abs(r.f - fs) <= 1e-6
+
+
+def test_exact_hessian_converges_fast_on_hs71():
+    nlp, x0, _, _ = _HS["hs71"]
+    r = solve(nlp, np.array(x0))
+    assert r.status is Status.SOLVED and r.iterations <= 12
+    err = [max(h["inf_pr"], h["inf_du"], h["compl"]) for h in r.history]
+    assert err[-1] <= 10.0 * err[-2] ** 2  # quadratic end game, not a linear crawl
+
+
+@pytest.mark.parametrize("name", list(_HS))
+def test_hock_schittkowski_ipopt_same_nlp(name):
+    pytest.importorskip("casadi")
+    nlp, x0, xs, fs = _HS[name]
+    r = solve_ipopt(nlp, np.array(x0), options=IpoptOptions(tol=1e-10))
+    assert r.status is Status.SOLVED, r.message
+    assert r.info["return_status"] == "Solve_Succeeded" and r.solver == "ipopt"
+    np.testing.assert_allclose(r.x, xs, rtol=0, atol=_X_TOL.get(name, 1e-6))
+    assert abs(r.f - fs) <= 1e-6
+    s = solve(nlp, np.array(x0))
+    np.testing.assert_allclose(r.x, s.x, atol=1e-6)
+    np.testing.assert_allclose(r.y_eq, s.y_eq, atol=1e-5)  # same sign convention
+    np.testing.assert_allclose(r.y_in, s.y_in, atol=1e-5)
+    np.testing.assert_allclose(r.z_lb - r.z_ub, s.z_lb - s.z_ub, atol=1e-5)
+    assert r.info["callback_counts"]["hess"] > 0  # IPOPT used our exact Hessian
+
+
+# ------------------------------------------------------------------ elastic mode, infeasibility
+
+
+def test_elastic_mode_recovers_from_inconsistent_linearisation():
+    # min (x - 1/2)^2  s.t.  x^2 - 1 >= 0,  -3 <= x <= 3, from x0 = 0.1: the linearisation
+    # -0.99 + 0.2 d >= 0 needs d >= 4.95 but the bound allows d <= 2.9 (inconsistent QP).
+    # Feasible set [-3, -1] U [1, 3]; the solution is x* = 1, f* = 1/4, y* = 1/2.
+    nlp = NLP(
+        lambda x, p: (x[0] - 0.5) ** 2,
+        1,
+        c_in=lambda x, p: jnp.stack([x[0] ** 2 - 1.0]),
+        lb=-3.0,
+        ub=3.0,
+        name="inconsistent",
+    )
+    r = solve(nlp, np.array([0.1]))
+    assert r.status is Status.SOLVED, r.message
+    assert r.history[1]["qp"] == "el" and r.info["elastic"] >= 1
+    np.testing.assert_allclose(r.x, [1.0], atol=1e-6)
+    assert abs(r.f - 0.25) <= 1e-6 and abs(r.y_in[0] - 0.5) <= 1e-5
+
+
+@pytest.mark.parametrize("x0", [[1.0], [0.5], [0.0]])
+def test_truly_infeasible_problem_is_reported(x0):
+    nlp = NLP(lambda x, p: x[0] ** 2, 1, c_eq=lambda x, p: jnp.stack([x[0] ** 2 + 1.0]))
+    r = solve(nlp, np.array(x0))
+    assert r.status is Status.INFEASIBLE and not r.success
+    assert "infeasib" in r.message and "not a solution" in r.message
+    assert r.kkt.inf_pr >= 1.0
+
+
+def test_infeasible_two_variables():
+    nlp = NLP(lambda x, p: x[0] + x[1], 2, c_eq=lambda x, p: jnp.stack([x @ x + 1.0]))
+    r = solve(nlp, np.array([1.0, 2.0]))
+    assert r.status is Status.INFEASIBLE, r.message
+
+
+# ------------------------------------------------------------------ failure statuses
+
+
+def _rosenbrock(n=10, slow=0.0):
+    def _sleep(x):
+        time.sleep(slow)
+        return np.zeros((), np.float64)
+
+    def f(x, p):
+        v = jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2)
+        if slow:
+            s = jax.pure_callback(
+                _sleep,
+                jax.ShapeDtypeStruct((), jnp.float64),
+                jax.lax.stop_gradient(x),
+                vmap_method="sequential",
+            )
+            v = v + s
+        return v
+
+    return NLP(f, n, name="rosenbrock")
+
+
+def test_max_iterations_returns_labelled_best_iterate():
+    nlp = _rosenbrock()
+    x0 = np.full(10, -1.2)
+    r = solve(nlp, x0, options=SQPOptions(max_iter=3))
+    assert r.status is Status.MAX_ITERATIONS and not r.success
+    assert r.best_iterate and "best iterate" in r.message and r.iterations == 3
+    errs = [max(h["inf_pr"], h["inf_du"], h["compl"]) for h in r.history]
+    assert r.kkt.error == pytest.approx(min(errs))
+    assert r.best_iteration == int(np.argmin(errs))
+    full = solve(nlp, x0)
+    assert full.status is Status.SOLVED
+    np.testing.assert_allclose(full.x, np.ones(10), atol=1e-6)
+
+
+def test_time_limit_is_honoured():
+    nlp = _rosenbrock(slow=0.02)  # every evaluation sleeps 20 ms
+    c = compile_nlp(nlp, (), np.full(10, -1.2))
+    t0 = time.perf_counter()
+    r = solve(c, np.full(10, -1.2), options=SQPOptions(time_limit=0.3))
+    wall = time.perf_counter() - t0
+    assert r.status is Status.TIME_LIMIT and r.best_iterate
+    assert wall < 1.0 and r.solve_seconds < 1.0
+
+
+def test_nan_objective_is_non_finite_not_a_crash():
+    nlp = NLP(lambda x, p: jnp.log(x[0]) + x[1] ** 2, 2)
+    r = solve(nlp, np.array([-1.0, 0.0]))
+    assert r.status is Status.NON_FINITE and "f" in r.message
+    nlp2 = NLP(lambda x, p: x @ x, 2, c_eq=lambda x, p: jnp.stack([jnp.sqrt(x[0]) - 1.0]))
+    r2 = solve(nlp2, np.array([-1.0, 0.0]))
+    assert r2.status is Status.NON_FINITE
+    r3 = solve(nlp2, np.array([np.nan, 0.0]))
+    assert r3.status is Status.NON_FINITE
+
+
+def test_nan_region_is_avoided_by_the_line_search():
+    # f is NaN for x > 1.5; the unconstrained Newton step from 0 lands at 2
+    def f(x, p):
+        return -2.0 * x[0] + 0.5 * x[0] ** 2 + jnp.where(x[0] > 1.5, jnp.nan, 0.0)
+
+    nlp = NLP(f, 1, c_in=lambda x, p: jnp.stack([1.2 - x[0]]))
+    r = solve(nlp, np.array([0.0]))
+    assert r.status is Status.SOLVED
+    np.testing.assert_allclose(r.x, [1.2], atol=1e-6)
+
+
+def test_qp_failure_is_reported_with_its_iteration():
+    nlp, x0, _, _ = _HS["hs71"]
+    r = solve(nlp, np.array(x0), options=SQPOptions(qp_max_iter=1, polish=False))
+    assert r.status is Status.QP_FAILURE and r.best_iterate
+    assert "At iteration 0" in r.message and "OSQP" in r.message
+
+
+def test_active_set_refinement_gives_exact_qp_solution():
+    from lpjax.solvers.sqp import _active_set_refine
+
+    rng = np.random.default_rng(5)
+    n, m = 12, 9
+    M = rng.standard_normal((n, n))
+    P = sp.csc_matrix(M @ M.T + np.eye(n))
+    q = rng.standard_normal(n)
+    A = sp.csc_matrix(rng.standard_normal((m, n)))
+    l = np.r_[np.zeros(2), np.full(m - 2, -np.inf)]  # two equalities, the rest c <= u
+    u = np.r_[np.zeros(2), 0.1 * np.ones(m - 2)]
+    # a rough starting guess (as from ADMM with eps 1e-2)
+    x0 = np.linalg.solve(P.toarray(), -q) * 0.9
+    out = _active_set_refine(P, q, A, l, u, x0, np.zeros(m))
+    assert out is not None
+    x, y = out
+    # independent KKT check in OSQP's convention P x + q + A^T y = 0
+    ax = A @ x
+    assert np.abs(P @ x + q + A.T @ y).max() < 1e-9
+    assert np.all(ax <= u + 1e-9) and np.all(ax >= l - 1e-9)
+    assert np.all(y[2:] >= -1e-12)  # upper-bound multipliers are non-negative
+    assert np.abs(y[2:] * (u[2:] - ax[2:])).max() < 1e-9
+
+
+# ------------------------------------------------------------------ warm starts, params, output
+
+
+def _disk_path(n_pts=30):
+    """Shortest 2-D path from a to b around the unit disk (banded, planner-like)."""
+    a, b = jnp.array([-2.0, -0.3]), jnp.array([2.0, 0.2])
+    n = 2 * (n_pts - 1) + 1
+
+    def pts(x):
+        return jnp.concatenate([a[None, :], x[:-1].reshape(n_pts - 1, 2), b[None, :]], axis=0)
+
+    def c_eq(x, p):  # equal spacing: |P_{i+1} - P_i| = L / N
+        d = jnp.diff(pts(x), axis=0)
+        return jnp.sqrt(jnp.sum(d**2, axis=1)) - x[-1] / n_pts
+
+    def c_in(x, p):  # points and midpoints outside the disk of radius p["r"]
+        q = pts(x)
+        q = jnp.concatenate([q, 0.5 * (q[1:] + q[:-1])], axis=0)
+        return jnp.sqrt(jnp.sum(q**2, axis=1)) / p["r"] - 1.0
+
+    lb = np.r_[np.full(n - 1, -5.0), 0.0]
+    ub = np.r_[np.full(n - 1, 5.0), 20.0]
+    nlp = NLP(lambda x, p: x[-1], n, c_eq, c_in, lb=lb, ub=ub, name="disk_path")
+    t = np.linspace(0, 1, n_pts + 1)[1:-1]
+    x0 = np.r_[np.stack([-2 + 4 * t, -0.3 + 0.5 * t + 1.2 * np.sin(np.pi * t)], 1).ravel(), 5.0]
+    return nlp, x0
+
+
+def test_warm_start_between_continuation_stages_and_no_retrace():
+    nlp, x0 = _disk_path()
+    c = compile_nlp(nlp, {"r": 1.0}, x0)
+    traces = dict(c.trace_counts)
+    r1 = solve(c, x0, {"r": 1.0})
+    assert r1.status is Status.SOLVED, r1.message
+    r2 = solve(c, r1.x, {"r": 1.05}, y0=r1)  # next stage: warm x and multipliers
+    assert r2.status is Status.SOLVED, r2.message
+    assert r2.iterations < r1.iterations and r2.f > r1.f
+    assert dict(c.trace_counts) == traces  # new params values: no re-trace
+    # an independent check of the solution: IPOPT on the same NLP object
+    pytest.importorskip("casadi")
+    ri = solve_ipopt(c, r1.x, {"r": 1.05}, IpoptOptions(tol=1e-9), y0=r1)
+    assert ri.status is Status.SOLVED
+    assert abs(ri.f - r2.f) < 1e-6
+
+
+def test_verbose_table_and_history(capsys):
+    nlp, x0, _, _ = _HS["hs71"]
+    r = solve(nlp, np.array(x0), options=SQPOptions(verbose=True))
+    out = capsys.readouterr().out
+    for col in ("iter", "objective", "inf_pr", "inf_du", "compl", "||d||", "alpha", "qp"):
+        assert col in out
+    assert "SOLVED" in out
+    keys = {"iter", "f", "inf_pr", "inf_du", "compl", "step", "alpha", "qp", "penalty", "time"}
+    assert keys <= set(r.history[-1])
+    assert np.all(np.diff(r.history_array("time")) >= 0)
+
+
+def test_options_validation():
+    with pytest.raises(ValueError):
+        SQPOptions(hessian="newton")
+    with pytest.raises(ValueError):
+        SQPOptions(time_limit=0.0)
+    nlp, x0, _, _ = _HS["hs6"]
+    with pytest.raises(ValueError, match="shape"):
+        solve(nlp, np.zeros(3))
+    with pytest.raises(ValueError, match="y0"):
+        solve(nlp, np.array(x0), y0=(np.zeros(2), np.zeros(0)))

@@ -1,0 +1,232 @@
+"""The planning NLP: kinematics, boundary data, sparsity and derivatives.
+
+Oracles: closed-form kinematics of simple paths, dense ``jax.jacfwd`` / ``jax.hessian``
+of the same functions, and central finite differences.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lpjax.scenarios import load_scenario
+from lpjax.se3 import axis_angle_to_quat, quat_to_matrix
+from lpjax.solvers.nlp import _greedy_colouring, compile_nlp
+from lpjax.trajectory.kinematics import body_rates, body_velocity, lateral_axes, slerp
+from lpjax.trajectory.transcription import SplineGuess, Transcription
+
+
+def _random_x(tr, rng, scale=0.05):
+    """A point near the straight line with plausible auxiliaries (no solve needed)."""
+    g = tr.straight_line()
+    P = g.position + scale * tr.L_ref * rng.standard_normal(g.position.shape)
+    Q = g.quaternion + scale * rng.standard_normal(g.quaternion.shape)
+    K = g.curvature + 0.02 * rng.standard_normal(g.curvature.shape)
+    v = rng.standard_normal((tr.n_nodes, tr.n_obs, 3))
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    lam = rng.uniform(0.2, 1.0, (tr.n_nodes, tr.n_obs))
+    return tr.pack(SplineGuess(P, Q, K), v, lam, s=rng.uniform(0.5, 2.0, tr.n_nodes))
+
+
+@pytest.fixture(scope="module")
+def rigid():
+    tr = Transcription(load_scenario("paper-rigid"), collocation=8, control_points=8, p_min=4)
+    prm = tr.default_params(p=6.0)
+    x = _random_x(tr, np.random.default_rng(0))
+    return tr, prm, compile_nlp(tr.nlp, prm, x, cache=False)
+
+
+@pytest.fixture(scope="module")
+def bendable():
+    tr = Transcription(load_scenario("paper-bendable"), collocation=6, control_points=7, p_min=9)
+    prm = tr.default_params(p=10.0)
+    x = _random_x(tr, np.random.default_rng(1))
+    return tr, prm, compile_nlp(tr.nlp, prm, x, cache=False)
+
+
+# ----------------------------------------------------------------------------- kinematics
+def test_lateral_axes_are_orthonormal():
+    for e0 in ([1, 0, 0], [0, 1, 0], [0.0, 0.6, 0.8], [1, 1, 1]):
+        E = lateral_axes(e0)
+        np.testing.assert_allclose(E @ E.T, np.eye(3), atol=1e-14)
+        np.testing.assert_allclose(E[0], np.asarray(e0) / np.linalg.norm(e0))
+    with pytest.raises(ValueError, match="e0"):
+        lateral_axes([0, 0, 0])
+
+
+def test_body_rates_and_velocity_closed_form():
+    # q(tau) = s(tau) * exp(tau * theta/2 * axis): a constant body rate theta * axis
+    # for any positive scale s (the rate formula normalises q)
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    theta = 1.3
+    for tau in (0.0, 0.4, 0.9):
+        q = np.asarray(axis_angle_to_quat(axis, theta * tau))
+        dq = 0.5 * theta * np.concatenate([[-q[1:] @ axis], q[0] * axis + np.cross(axis, q[1:])])
+        s, ds = 2.0 + tau, 1.0
+        w = np.asarray(body_rates(jnp.asarray(s * q), jnp.asarray(ds * q + s * dq)))
+        np.testing.assert_allclose(w, theta * axis, atol=1e-12)
+        R = np.asarray(quat_to_matrix(jnp.asarray(q)))
+        dp = np.array([1.0, 2.0, -0.5])
+        np.testing.assert_allclose(
+            np.asarray(body_velocity(jnp.asarray(3.0 * q), jnp.asarray(dp))), R.T @ dp, atol=1e-12
+        )
+
+
+def test_slerp_endpoints_and_constant_rate():
+    q0 = np.asarray(axis_angle_to_quat(np.array([1.0, 0, 0]), 0.3))
+    q1 = -np.asarray(axis_angle_to_quat(np.array([0, 0, 1.0]), 1.1))  # sign flip: short way
+    s = np.linspace(0, 1, 11)
+    q = slerp(q0, q1, s)
+    np.testing.assert_allclose(q[0], q0, atol=1e-14)
+    np.testing.assert_allclose(q[-1], -q1, atol=1e-14)
+    ang = 2 * np.arccos(np.clip(np.abs(np.sum(q[1:] * q[:-1], axis=1)), -1, 1))
+    np.testing.assert_allclose(ang, ang[0], atol=1e-12)
+
+
+def test_path_along_the_heading_has_no_lateral_velocity(rigid):
+    tr, prm, _ = rigid
+    # start pose kept, positions along R(q_start) e0: u > 0, lateral = 0, omega = 0
+    q = tr.q_start
+    head = np.asarray(quat_to_matrix(jnp.asarray(q))) @ np.array([1.0, 0.0, 0.0])
+    g = tr.spline.greville()
+    P = tr.p_start[None] + 5.0 * g[:, None] * head[None]
+    Q = np.tile(q, (tr.n_ctrl, 1))
+    s = tr.sample(SplineGuess(P, Q, np.zeros(tr.n_ctrl)), np.linspace(0, 1, 31))
+    np.testing.assert_allclose(s["lateral_tau"], 0.0, atol=1e-12)
+    np.testing.assert_allclose(s["u_tau"], 5.0, rtol=1e-12)
+    np.testing.assert_allclose(s["omega_tau"], 0.0, atol=1e-12)
+    # time-optimal reparametrisation: at the speed bound everywhere, T_f = 5 / 30
+    scale, t = tr.time_map(s)
+    np.testing.assert_allclose(scale, 5.0 / 30.0, rtol=1e-12)
+    assert t[-1] == pytest.approx(5.0 / 30.0, rel=1e-12)
+
+
+def test_boundary_poses_are_fixed_by_elimination(rigid, bendable):
+    for tr, _prm, _ in (rigid, bendable):
+        x = _random_x(tr, np.random.default_rng(5), scale=0.3)
+        s = tr.sample(tr.guess_from_x(x), [0.0, 1.0])
+        np.testing.assert_allclose(s["position"][0], tr.p_start, atol=1e-14)
+        np.testing.assert_allclose(s["position"][1], tr.p_goal, atol=1e-14)
+        np.testing.assert_allclose(s["quaternion"][0], tr.q_start, atol=1e-14)
+        np.testing.assert_allclose(s["quaternion"][1], tr.q_goal, atol=1e-14)
+        np.testing.assert_allclose(s["curvature"], [tr.k_start, tr.k_goal], atol=1e-14)
+        # pack / unpack round trip
+        u = tr.unpack(x)
+        x2 = tr.pack(tr.guess_from_x(x), u["v"], u["lam"], s=u["s"])
+        np.testing.assert_array_equal(x2, x)
+
+
+def test_straight_line_cost_is_the_distance(rigid):
+    tr, prm, _ = rigid
+    x = tr.pack(tr.straight_line(), np.zeros((tr.n_nodes, tr.n_obs, 3)))
+    terms = tr.objective_terms(jnp.asarray(x), prm)
+    d = np.linalg.norm(tr.p_goal - tr.p_start)
+    # sqrt(|p'|^2 + eps^2) with eps = 1% of d: relative bias 5e-5
+    assert float(terms["length"]) == pytest.approx(d, rel=1e-4)
+    assert float(terms["quaternion"]) < 1e-2  # slerp at the Greville points: |q| ~ 1
+
+
+def test_curvature_bound_is_intersected_with_the_valid_range(bendable):
+    tr, _, _ = bendable
+    lo, hi = tr.kappa_bound
+    # enclosing body at p_min = 9: sigma_1 = 5 * 3^(1/9); valid |k| < pi / sigma_1
+    kv = math.pi / (5.0 * 3.0 ** (1.0 / 9.0))
+    assert hi == pytest.approx(0.98 * kv) and lo == pytest.approx(-0.98 * kv)
+    assert hi < 1.0 and any("DESIGN.md item 7" in n for n in tr.notes)
+    lb, ub = tr.nlp.lb, tr.nlp.ub
+    sl = tr.layout.slices["kappa"]
+    assert np.all(lb[sl] == lo) and np.all(ub[sl] == hi)
+    with pytest.raises(ValueError, match="curvature"):
+        Transcription(load_scenario("paper-bendable"), collocation=6, control_points=7, p_min=4)
+
+
+def test_projection_form_sizes():
+    sc = load_scenario("paper-rigid")
+    trm = Transcription(sc, collocation=8, control_points=8)
+    trp = Transcription(sc, collocation=8, control_points=8, constraint_form="projection")
+    assert trp.layout.n == trm.layout.n - 8  # no multipliers
+    x = _random_x(trp, np.random.default_rng(0))
+    prm = trp.default_params(p=6.0)
+    ce = jax.eval_shape(trp.c_eq, x, prm)
+    ci = jax.eval_shape(trp.c_in, x, prm)
+    assert ce.shape == (8 * 2 + 8 * 4,)  # lateral (2) + P n = 0 and F = 1 (4)
+    assert ci.shape == (8 * 2,)  # sign condition + safety
+    with pytest.raises(ValueError, match="constraint_form"):
+        Transcription(sc, collocation=8, control_points=8, constraint_form="literal")
+
+
+# ----------------------------------------------------------------------------- sparsity
+def _dense_jacobians(tr, prm, x):
+    je = np.asarray(jax.jacfwd(tr.c_eq)(jnp.asarray(x), prm))
+    ji = np.asarray(jax.jacfwd(tr.c_in)(jnp.asarray(x), prm))
+    return je, ji
+
+
+@pytest.mark.parametrize("which", ["rigid", "bendable"])
+def test_sparse_jacobians_equal_dense_and_patterns_cover_them(which, request):
+    tr, prm, cn = request.getfixturevalue(which)
+    rng = np.random.default_rng(11)
+    for _ in range(2):
+        x = _random_x(tr, rng, scale=0.2)
+        je, ji = _dense_jacobians(tr, prm, x)
+        Je, Ji = cn.jacobians(x, prm)
+        pe, pi = tr.jacobian_patterns()
+        assert not np.any((je != 0) & ~pe.toarray())
+        assert not np.any((ji != 0) & ~pi.toarray())
+        np.testing.assert_allclose(Je.toarray(), je, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(Ji.toarray(), ji, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("which", ["rigid", "bendable"])
+def test_jacobian_matches_finite_differences(which, request):
+    tr, prm, cn = request.getfixturevalue(which)
+    rng = np.random.default_rng(12)
+    x = _random_x(tr, rng, scale=0.2)
+    Je, Ji = cn.jacobians(x, prm)
+    h = 1e-6
+    for _ in range(4):
+        d = rng.standard_normal(x.size)
+        ce_p, ci_p = cn.constraints(x + h * d, prm)
+        ce_m, ci_m = cn.constraints(x - h * d, prm)
+        np.testing.assert_allclose(Je @ d, (ce_p - ce_m) / (2 * h), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(Ji @ d, (ci_p - ci_m) / (2 * h), rtol=1e-6, atol=1e-6)
+        g = cn.gradient(x, prm)
+        fd = (cn.objective(x + h * d, prm) - cn.objective(x - h * d, prm)) / (2 * h)
+        assert g @ d == pytest.approx(fd, rel=1e-6, abs=1e-7)
+
+
+@pytest.mark.parametrize("which", ["rigid", "bendable"])
+def test_hessian_matches_dense_and_finite_differences(which, request):
+    tr, prm, cn = request.getfixturevalue(which)
+    rng = np.random.default_rng(13)
+    x = _random_x(tr, rng, scale=0.2)
+    ye = rng.standard_normal(cn.m_eq)
+    yi = rng.uniform(0, 1, cn.m_in)
+    H = cn.hess_lag(x, ye, yi, prm).toarray()
+
+    def lag(x):
+        return tr.objective(x, prm) - ye @ tr.c_eq(x, prm) - yi @ tr.c_in(x, prm)
+
+    Hd = np.asarray(jax.hessian(lag)(jnp.asarray(x)))
+    np.testing.assert_allclose(H, Hd, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(Hd).max()))
+    assert not np.any((Hd != 0) & ~tr.hessian_pattern().toarray())
+    grad = jax.jit(jax.grad(lag))
+    h = 1e-5
+    for _ in range(3):
+        d = rng.standard_normal(x.size)
+        fd = np.asarray(grad(jnp.asarray(x + h * d))) - np.asarray(grad(jnp.asarray(x - h * d)))
+        np.testing.assert_allclose(H @ d, fd / (2 * h), rtol=1e-5, atol=1e-5)
+
+
+def test_jacobian_compression_does_not_grow_with_the_nodes():
+    """Seeds (colours) of the compressed Jacobian are independent of N: linear cost."""
+    sc = load_scenario("paper-rigid")
+    counts = []
+    for n in (40, 80, 160):
+        tr = Transcription(sc, collocation=n, control_points=n)
+        pe, pi = tr.jacobian_patterns()
+        colours = _greedy_colouring(pe.tocsc())
+        counts.append((int(colours.max()) + 1, int(np.diff(pe.tocsr().indptr).max())))
+    assert counts[0] == counts[1] == counts[2], counts
