@@ -18,7 +18,8 @@ r"""Initial guesses for the planning NLP, without help from the user.
 
    the last summed over robot *surface samples* ``v_k`` (a coarse grid of the robot's Lp
    surface, bent with the sampled curvature) at the nodes and the midpoints between
-   them (and averaged over those poses), with ``w_k`` their obstacle-frame images and ``N_o`` the obstacle's Lp norm: the
+   them (and averaged over those poses), with ``w_k`` their obstacle-frame images and
+   ``N_o`` the obstacle's Lp norm: the
    Lp margin of every penetrating surface point. It is a cheap, smooth upper-bound
    relative of the clearance (min over the body) that gives a gradient to every point
    inside the obstacle, also where the robot swallows the obstacle's centre (there the

@@ -1,0 +1,1 @@
+"""Trajectory transcription: B-splines, SE(3) kinematics, the planning NLP."""
