@@ -5,24 +5,42 @@ The pipeline (the paper's section VII done as a library, DESIGN.md item 9):
 1. **Transcription** (:class:`lpjax.trajectory.transcription.Transcription`): clamped
    cubic B-splines for position, quaternion (normalised inside the formulas) and, for
    a bendable robot, curvature; the kinematics reduced to zero lateral velocity at
-   the collocation nodes; per node and obstacle an auxiliary closest point (and
-   multiplier) with the safety constraints of :mod:`lpjax.collision.constraints`;
-   cost = path length (+ curvature term) + rotation regulariser. Sparse Jacobian and
-   Hessian patterns from the B-spline support.
+   the collocation nodes; per node and obstacle an auxiliary closest point and
+   multiplier with the safety constraints of :mod:`lpjax.collision.constraints`;
+   cost = path length (+ 0.1 int |kappa| dt) + small regularisers that make the
+   problem well posed (rotation and translation effort in tau, bending rate).
+   Sparse Jacobian and Hessian patterns from the B-spline support.
 2. **Initial guess** (:mod:`lpjax.trajectory.initial`): the straight line and detours
    around each obstacle it hits, relaxed by an optax penalty phase on the control
-   points (clearance penalty from :func:`lpjax.collision.clearance.clearance`); the
-   best candidate's closest points and multipliers come from the same solver.
+   points; closest points and multipliers from :func:`lpjax.collision.clearance`.
 3. **Continuation in p** (``PlannerSpec.p_schedule``, ratios <= 1.5, inserted where
-   needed): every stage is solved by the SQP of :mod:`lpjax.solvers.sqp` (or IPOPT,
+   needed): each stage is solved by the SQP of :mod:`lpjax.solvers.sqp` (or IPOPT,
    ``solver="ipopt"``) warm-started with the previous stage's point and multipliers.
    ``p`` is a traced parameter: one compilation for all stages.
+
+   Every stage adds the proximal term ``proximal_weight / N * sum |v - v_ref|^2`` on
+   the closest points, centred at the stage's starting point. On flat-on-flat contacts
+   (the Lp bodies' faces are flat to high order at their centres, for every p > 2) the
+   closest point is determined only to high order: the reduced Hessian has eigenvalues
+   of 1e-6 in those directions, which the SQP's convexification turns into tiny steps.
+   The term removes that flatness; it does not touch the safety constraints (they hold
+   exactly at every solution), only the optimality of the path, by about 1e-3
+   relative (measured: the benchmark compares with the unregularised optimum).
 4. **Safety between the nodes**: :func:`lpjax.collision.clearance.clearance` at
    ``dense_samples`` points in every interval between nodes. Where a sample is unsafe
-   (clearance < 1) the margins of the two neighbouring nodes are raised by 1.5x the
-   deficit and the last stage is re-solved warm-started (no recompilation: margins
-   are traced). ``status == "solved"`` only if the last solve met the KKT tolerance
-   *and* the dense check passed.
+   (clearance < 1, or its Newton solve did not converge twice) the planner inserts a
+   node at the worst sample when the deficit exceeds :data:`INSERT_DEFICIT` (a fast
+   turn or bend between two nodes; the NLP is rebuilt and recompiled, the path, closest
+   points and multipliers are carried over), and otherwise raises the margins of the two
+   neighbouring nodes by 1.5x the deficit (the dip of a path sliding along a face).
+   Then the last stage is solved again. ``status == "solved"`` only if the last solve
+   met the KKT tolerance *and* the dense check passed.
+
+Time: for the rigid experiment nothing in the cost depends on time, and the reported
+trajectory follows the time-optimal reparametrisation of the planned path under the
+speed and rate bounds (so ``final_time`` is the least time in which this path can be
+driven); for the bendable one the node time scales are NLP unknowns
+(:mod:`lpjax.trajectory.transcription`, "Final time").
 
 Status strings: ``solved``, ``max_iterations``, ``infeasible``, ``qp_failure``,
 ``non_finite``, ``time_limit``, ``unsafe`` (converged, but the dense check failed after
@@ -62,6 +80,13 @@ __all__ = [
 
 #: Largest ratio between consecutive exponents of the continuation (DESIGN.md item 9).
 MAX_P_RATIO = 1.5
+
+#: Newton iterations of the clearance solver's second try on unconverged samples.
+RETRY_ITERATIONS = 40
+
+#: Dense-check deficit (1 - clearance) above which a node is inserted instead of
+#: raising margins (see :meth:`Planner.refine`).
+INSERT_DEFICIT = 0.01
 
 _STATUS = {
     Status.SOLVED: "solved",
@@ -136,7 +161,9 @@ class PlanResult:
         path_length: pure path length of the centre, int |p_dot| dt (dense quadrature).
         paper_cost: path length + curvature_weight * int |kappa| dt (the paper's cost,
             unsmoothed, no regulariser).
-        rotation_cost: the regulariser rotation_weight * int |omega_tau|^2 dtau.
+        rotation_cost: the rotation regulariser rotation_weight * int |omega_tau|^2 dtau.
+        regulariser_cost: all regularisers together (rotation, translation, bending rate,
+            quaternion gauge, proximal): ``cost`` minus the smoothed paper terms.
         final_time: T_f (honours the speed and rate bounds on the dense samples).
         iterations: NLP iterations over all stages and refinements.
         kkt_residual: KKT error of the last solve (max of scaled residuals).
@@ -166,6 +193,7 @@ class PlanResult:
     path_length: float
     paper_cost: float
     rotation_cost: float
+    regulariser_cost: float
     final_time: float
     iterations: int
     kkt_residual: float
@@ -201,6 +229,7 @@ class PlanResult:
             "path_length": self.path_length,
             "paper_cost": self.paper_cost,
             "rotation_cost": self.rotation_cost,
+            "regulariser_cost": self.regulariser_cost,
             "final_time": self.final_time,
             "iterations": self.iterations,
             "kkt_residual": self.kkt_residual,
@@ -347,12 +376,20 @@ class Planner:
     @property
     def formulation(self) -> str:
         tr = self.transcription
-        t = "T_f variable" if tr.time_variable else "T_f eliminated (minimal feasible time)"
+        c = self.scenario.cost
+        t = (
+            "node time scales dt/dtau as unknowns (the cost depends on time)"
+            if tr.time_variable
+            else "time map eliminated (time-optimal reparametrisation of the path)"
+        )
+        reg = f"rotation {c.rotation_weight:g}, translation {c.translation_weight:g}"
+        if tr.bendable:
+            reg += f", bending rate {c.curvature_rate_weight:g}"
         return (
             f"flat B-spline transcription: degree {tr.degree}, {tr.n_ctrl} control points "
             f"(position, quaternion{', curvature' if tr.bendable else ''}), {tr.n_nodes} "
-            f"nodes, lateral-velocity kinematics, {tr.form} collision form, {t}, "
-            f"rotation regulariser {self.scenario.cost.rotation_weight:g}, "
+            f"nodes, lateral-velocity kinematics, {tr.form} collision form, {t}; "
+            f"regularisers {reg}, proximal {self.scenario.planner.proximal_weight:g}; "
             f"p schedule {', '.join(f'{p:g}' for p in self.schedule)}"
         )
 
@@ -466,10 +503,36 @@ class Planner:
         mids = (t[:-1, None] + np.diff(t)[:, None] * inner[None, :]).reshape(-1)
         return np.sort(np.concatenate([t, mids]))
 
-    def clearance_at(self, guess: SplineGuess, tau: np.ndarray, p: float) -> dict[str, Any]:
-        """Clearance (K, M) of the Lp models at exponent ``p`` along the path."""
+    def clearance_at(
+        self, guess: SplineGuess, tau: np.ndarray, p: float, iterations: int | None = None
+    ) -> dict[str, Any]:
+        """Clearance (K, M) of the Lp models at exponent ``p`` along the path.
+
+        Samples whose Newton solve did not converge within the default iteration count
+        (degenerate flat-on-flat contacts need more) are solved again with
+        ``RETRY_ITERATIONS``; ``converged`` reports the final state.
+        """
+        out = self._clearance_at(guess, tau, p, iterations)
+        if iterations is None and not np.all(out["converged"]):
+            again = self._clearance_at(guess, tau, p, RETRY_ITERATIONS)
+            for key in ("value", "converged", "point", "multiplier"):
+                out[key] = np.where(
+                    out["converged"].reshape(out["converged"].shape + (1,) * (out[key].ndim - 2)),
+                    out[key],
+                    again[key],
+                )
+        return out
+
+    def _clearance_at(
+        self, guess: SplineGuess, tau: np.ndarray, p: float, iterations: int | None
+    ) -> dict[str, Any]:
         tr = self.transcription
-        samp = tr.sample(guess, tau)
+        tau = np.asarray(tau, dtype=np.float64)
+        k = tau.size
+        # pad to a multiple of 128 samples so that refinements (new node counts) reuse
+        # the compiled clearance solver
+        pad = -k % 128
+        samp = tr.sample(guess, np.concatenate([tau, np.full(pad, tau[-1])]))
         pos = jnp.asarray(samp["position"])
         quat = jnp.asarray(samp["quaternion"])
         kap = jnp.asarray(samp["curvature"])
@@ -478,21 +541,98 @@ class Planner:
         for j in range(tr.n_obs):
             obs, opose = tr.obstacle(j, jnp.asarray(min(p, tr._obs[j]["p"])))
             robot = tr.robot_shape(kap if tr.bendable else 0.0, jnp.asarray(pr))
-            c = clearance(robot, build(Pose, position=pos, quaternion=quat), obs, opose)
+            c = clearance(
+                robot, build(Pose, position=pos, quaternion=quat), obs, opose, iterations=iterations
+            )
             vals.append(np.asarray(c.value))
             conv.append(np.asarray(c.converged))
             pts.append(np.asarray(c.point))
             lam.append(np.asarray(c.multiplier))
         return {
-            "value": np.stack(vals, axis=1),
-            "converged": np.stack(conv, axis=1),
-            "point": np.stack(pts, axis=1),
-            "multiplier": np.stack(lam, axis=1),
-            "samples": samp,
+            "value": np.stack(vals, axis=1)[:k],
+            "converged": np.stack(conv, axis=1)[:k],
+            "point": np.stack(pts, axis=1)[:k],
+            "multiplier": np.stack(lam, axis=1)[:k],
+            "samples": {key: val[:k] for key, val in samp.items()},
         }
 
+    # ------------------------------------------------------------------ refinement
+    def refine(
+        self,
+        x: np.ndarray,
+        margin: np.ndarray,
+        dense_tau: np.ndarray,
+        val: np.ndarray,
+        conv: np.ndarray,
+        y: Any = None,
+    ) -> tuple[np.ndarray, np.ndarray, int, Any]:
+        """React to a failed dense check; returns ``(x, margin, nodes inserted, y)``.
+
+        In every interval between nodes with an unsafe sample: if the deficit
+        ``1 - clearance`` exceeds ``INSERT_DEFICIT`` (or a clearance solve did not
+        converge), a node is inserted at the worst sample (the path moves too much
+        between the nodes for margins to help: e.g. a fast rotation or bend); otherwise
+        the margins of the two bracketing nodes are raised by 1.5x the deficit (the
+        dip between nodes of a path sliding along a face). Insertion rebuilds the
+        transcription (same control points: the spline part of ``x`` is kept; new
+        nodes get closest points from the clearance solver) and recompiles the NLP.
+        """
+        tr = self.transcription
+        t = tr.tau
+        idx = np.clip(np.searchsorted(t, dense_tau, side="right") - 1, 0, t.size - 2)
+        bad = (val < 1.0) | ~conv
+        deficit = np.where(bad, np.maximum(1.0 - val, 0.0), 0.0)
+        new_tau = []
+        need = np.zeros_like(margin)
+        for k in np.unique(idx[np.any(bad, axis=1)]):
+            in_k = idx == k
+            d_k = deficit[in_k].max(axis=0)  # (M,)
+            if np.any(d_k > INSERT_DEFICIT) or not np.all(conv[in_k]):
+                worst = np.argmax(deficit[in_k].max(axis=1) + (~conv[in_k]).any(axis=1))
+                tk = float(dense_tau[in_k][worst])
+                if t[k] < tk < t[k + 1]:
+                    new_tau.append(tk)
+                    continue
+            for node in (k, k + 1):
+                need[node] = np.maximum(need[node], np.where(d_k > 0, 1.5 * d_k + 1e-3, 0.0))
+        margin = np.minimum(margin + need, 0.5)
+        if not new_tau:
+            return x, margin, 0, y
+        # rebuild with the inserted nodes
+        g = tr.guess_from_x(x)
+        u = tr.unpack(np.asarray(x))
+        nodes = np.unique(np.concatenate([t, new_tau]))
+        tr2 = Transcription(
+            self.scenario,
+            control_points=tr.n_ctrl,
+            degree=tr.degree,
+            constraint_form=tr.form,
+            p_min=self.schedule[0],
+            nodes=nodes,
+        )
+        p = self.schedule[-1]
+        old = np.searchsorted(nodes, t)  # where the old nodes went
+        fresh = np.setdiff1d(np.arange(nodes.size), old)
+        cl = self.clearance_at(g, nodes, p)
+        V, L = closest_points(tr2, g, p, {"point": cl["point"], "multiplier": cl["multiplier"]})
+        V[old] = np.asarray(u["v"])
+        if u["lam"] is not None:
+            L[old] = np.asarray(u["lam"])
+        m2 = np.zeros((nodes.size, tr.n_obs))
+        m2[old] = margin
+        for i in fresh:  # a new node inherits the larger margin of its neighbours
+            m2[i] = np.maximum(m2[i - 1], m2[min(i + 1, nodes.size - 1)])
+        s_nodes = None
+        if tr.time_variable:
+            s_nodes = np.interp(nodes, t, np.asarray(u["s"]))
+        x2 = tr2.pack(g, V, L if tr2.layout.has_lambda else None, s=s_nodes)
+        y2 = None if y is None else _carry_multipliers(tr, tr2, old, y)
+        self.transcription = tr2
+        self.compiled = None
+        return x2, m2, len(new_tau), y2
+
     # ------------------------------------------------------------------ results
-    def _collocation(self, x: np.ndarray, p: float, margin: np.ndarray, tf: float) -> Any:
+    def collocation_data(self, x: np.ndarray, p: float, margin: np.ndarray, tf: float) -> Any:
         tr = self.transcription
         u = tr.unpack(jnp.asarray(x))
         nodes = tr.node_states(u)
@@ -528,7 +668,7 @@ class Planner:
             margins=np.asarray(margin, dtype=np.float64),
         )
 
-    def _trajectory(self, guess: SplineGuess, tau: np.ndarray, s_nodes: Any) -> Any:
+    def trajectory(self, guess: SplineGuess, tau: np.ndarray, s_nodes: Any) -> Any:
         tr = self.transcription
         smp = tr.sample(guess, tau)
         s, t = tr.time_map(smp, s_nodes)
@@ -543,7 +683,7 @@ class Planner:
         )
         return traj, float(t[-1]), s
 
-    def _costs(self, x: np.ndarray, p: float, traj: Trajectory) -> dict[str, float]:
+    def costs(self, x: np.ndarray, p: float, traj: Trajectory) -> dict[str, float]:
         """Pure (unsmoothed) path length and paper cost, and the regulariser."""
         tr = self.transcription
         prm = tr.default_params(p=p)
@@ -560,12 +700,33 @@ class Planner:
         k = np.abs(traj.curvature)
         kint = float(np.sum(0.5 * (k[1:] + k[:-1]) * np.diff(traj.t)))
         w = self.scenario.cost.curvature_weight if tr.bendable else 0.0
+        smooth = terms["length"] + terms.get("curvature", 0.0) + terms.get("time", 0.0)
         return {
             "length": length,
             "paper": length + w * kint,
             "curvature_integral": kint,
             "rotation": terms["rotation"],
+            "regularisers": float(sum(terms.values()) - smooth),
+            "terms": terms,
         }
+
+
+def _carry_multipliers(tr: Transcription, tr2: Transcription, old: np.ndarray, y: Any) -> Any:
+    """Multipliers of ``tr`` mapped onto ``tr2`` (old node i became node ``old[i]``).
+
+    Rows and variables of the old nodes keep their multipliers, the spline variables
+    keep their bound multipliers, the inserted nodes start at 0.
+    """
+    ye, yi, z = y.multipliers if isinstance(y, SolveResult) else y
+    e1, i1, v1 = tr.row_nodes()
+    e2, i2, v2 = tr2.row_nodes()
+    ye2, yi2, z2 = np.zeros(e2.size), np.zeros(i2.size), np.zeros(v2.size)
+    z2[v2 < 0] = np.asarray(z)[v1 < 0]
+    for k, o in enumerate(old):
+        ye2[e2 == o] = np.asarray(ye)[e1 == k]
+        yi2[i2 == o] = np.asarray(yi)[i1 == k]
+        z2[v2 == o] = np.asarray(z)[v1 == k]
+    return ye2, yi2, z2
 
 
 def _history_rows(res: SolveResult, stage: int, p: float, it0: int, t0: float) -> list[dict]:
@@ -694,12 +855,14 @@ def plan(
     assert res is not None
     p_last = pl_.schedule[-1] if not failed else stages[-1]["p"]
 
-    # dense safety check, with margin refinement
-    dense_tau = pl_.dense_tau()
+    # dense safety check, with refinement: nodes inserted where the deficit is large,
+    # margins raised where it is small
     dense_min = float("nan")
     unsafe_msg = ""
     if not failed:
         for k in range(int(spec.max_refinements) + 1):
+            tr = pl_.transcription
+            dense_tau = pl_.dense_tau()
             g = tr.guess_from_x(x)
             cl = pl_.clearance_at(g, dense_tau, p_last)
             val = cl["value"]
@@ -714,24 +877,17 @@ def plan(
                     f"{'' if np.all(conv) else ', some clearance solves did not converge'}"
                 )
                 break
-            # raise the margins at the nodes bracketing each unsafe sample, once per
-            # node by 1.5x the worst deficit next to it (the deficit is measured with
-            # the current margins, so the raise is cumulative over refinements)
-            idx = np.clip(np.searchsorted(tr.tau, dense_tau, side="right") - 1, 0, tr.n_nodes - 2)
-            need = np.zeros_like(margin)
-            for s_i, j in zip(*np.nonzero(bad), strict=True):
-                deficit = max(1.0 - float(val[s_i, j]), 0.0)
-                for node in (idx[s_i], idx[s_i] + 1):
-                    need[node, j] = max(need[node, j], 1.5 * deficit + 1e-3)
-            margin = np.minimum(margin + need, 0.5)
+            x, margin, inserted, y = pl_.refine(x, margin, dense_tau, val, conv, y)
+            what = (
+                f"{inserted} nodes inserted (N = {pl_.transcription.n_nodes})"
+                if inserted
+                else f"node margins raised to at most {margin.max():.4f}"
+            )
             log(
                 f"  dense check: min clearance {dense_min:.6f} < 1 at {int(np.sum(bad))} "
-                f"samples; margins raised (max {margin.max():.4f}), re-solving"
+                f"samples; {what}; re-solving"
             )
-            notes.append(
-                f"refinement {k + 1}: dense min clearance {dense_min:.6f}, node margins "
-                f"raised to at most {margin.max():.4f}"
-            )
+            notes.append(f"refinement {k + 1}: dense min clearance {dense_min:.6f}, {what}")
             r = pl_.solve_stage(
                 x,
                 p_last,
@@ -741,6 +897,7 @@ def plan(
                 verbose=verbose,
                 time_limit=remaining(),
             )
+            compile_s = pl_.compile_seconds
             history += _history_rows(r, stage_k, p_last, iters, t_hist)
             iters += r.iterations
             t_hist += r.solve_seconds
@@ -752,6 +909,7 @@ def plan(
                     "seconds": r.solve_seconds,
                     "objective": r.f,
                     "refinement": k + 1,
+                    "nodes": pl_.transcription.n_nodes,
                 }
             )
             stage_k += 1
@@ -762,15 +920,17 @@ def plan(
             x, y = r.x, r
     if failed:
         x = res.x
+    tr = pl_.transcription
+    dense_tau = pl_.dense_tau()
 
     g = tr.guess_from_x(x)
     s_nodes = np.asarray(tr.unpack(x)["s"]) if tr.time_variable else None
-    traj, tf, s_dense = pl_._trajectory(g, dense_tau, s_nodes)
+    traj, tf, s_dense = pl_.trajectory(g, dense_tau, s_nodes)
     if failed or not math.isfinite(dense_min):
         cl = pl_.clearance_at(g, dense_tau, p_last)
         dense_min = float(np.min(cl["value"]))
-    colloc = pl_._collocation(x, p_last, margin, tf)
-    costs = pl_._costs(x, p_last, traj)
+    colloc = pl_.collocation_data(x, p_last, margin, tf)
+    costs = pl_.costs(x, p_last, traj)
 
     if failed:
         status = _STATUS.get(res.status, res.status.value)
@@ -797,6 +957,7 @@ def plan(
         path_length=costs["length"],
         paper_cost=costs["paper"],
         rotation_cost=costs["rotation"],
+        regulariser_cost=costs["regularisers"],
         final_time=float(tf),
         iterations=int(iters),
         kkt_residual=float(res.kkt.error),

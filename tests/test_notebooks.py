@@ -16,9 +16,20 @@ from nbclient import NotebookClient
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 TIMEOUT_S = 300
+#: Notebooks run by ``make test-slow`` only, with the reason.
+SLOW = {
+    # compiles the bent-robot NLP and clearance solver and runs the whole ladder:
+    # ~100 s on 2 cores, a sixth of the CI budget (the same solve is checked in
+    # tests/test_planner.py, also slow)
+    "04_bendable_experiment.ipynb",
+}
+EXECUTE = [
+    pytest.param(p, id=p.name, marks=[pytest.mark.slow] if p.name in SLOW else [])
+    for p in NOTEBOOKS
+]
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+@pytest.mark.parametrize("path", EXECUTE)
 def test_notebook_executes(path, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(path, as_version=4)

@@ -164,7 +164,13 @@ def _dense_jacobians(tr, prm, x):
     return je, ji
 
 
-@pytest.mark.parametrize("which", ["rigid", "bendable"])
+# The bendable variants of the two dense comparisons trace jax.jacfwd / jax.hessian of
+# the whole bent-robot NLP eagerly (~70 s each on 2 cores): run by `make test-slow`; the
+# bendable NLP's derivatives are still checked against finite differences below.
+DENSE = ["rigid", pytest.param("bendable", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("which", DENSE)
 def test_sparse_jacobians_equal_dense_and_patterns_cover_them(which, request):
     tr, prm, cn = request.getfixturevalue(which)
     rng = np.random.default_rng(11)
@@ -197,7 +203,7 @@ def test_jacobian_matches_finite_differences(which, request):
         assert g @ d == pytest.approx(fd, rel=1e-6, abs=1e-7)
 
 
-@pytest.mark.parametrize("which", ["rigid", "bendable"])
+@pytest.mark.parametrize("which", DENSE)
 def test_hessian_matches_dense_and_finite_differences(which, request):
     tr, prm, cn = request.getfixturevalue(which)
     rng = np.random.default_rng(13)
@@ -230,3 +236,23 @@ def test_jacobian_compression_does_not_grow_with_the_nodes():
         colours = _greedy_colouring(pe.tocsc())
         counts.append((int(colours.max()) + 1, int(np.diff(pe.tocsr().indptr).max())))
     assert counts[0] == counts[1] == counts[2], counts
+
+
+def test_new_parameter_values_do_not_recompile(rigid):
+    """p, margins and the proximal centre are traced: new values reuse the compilation."""
+    tr, prm, cn = rigid
+    x = _random_x(tr, np.random.default_rng(3))
+    cn.eval_derivs(x, prm)
+    cn.eval_hess_upper(x, np.zeros(cn.m_eq), np.zeros(cn.m_in), prm)
+    before = dict(cn.trace_counts)
+    for p in (4.0, 9.5, 20.0):
+        prm2 = tr.default_params(p=p, margin=0.01, v_ref=tr.unpack(x)["v"])
+        f1 = cn.objective(x, prm2)
+        cn.eval_derivs(x, prm2)
+        cn.eval_hess_upper(x, np.zeros(cn.m_eq), np.zeros(cn.m_in), prm2)
+        assert np.isfinite(f1)
+    assert cn.trace_counts == before
+    # and the values did change with p (the parameter is really used)
+    _, c4 = cn.constraints(x, tr.default_params(p=4.0))
+    _, c20 = cn.constraints(x, tr.default_params(p=20.0))
+    assert np.max(np.abs(c4 - c20)) > 1e-3

@@ -15,6 +15,7 @@ from .clearance import clearance as clearance
 from .constraints import FORMS as FORMS
 from .constraints import SafetyJacobian as SafetyJacobian
 from .constraints import SafetyResiduals as SafetyResiduals
+from .constraints import model_corners as model_corners
 from .constraints import multiplier_residuals as multiplier_residuals
 from .constraints import paper_residuals as paper_residuals
 from .constraints import residual_names as residual_names

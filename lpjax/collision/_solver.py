@@ -50,9 +50,11 @@ maximum is attained on one of 30 directions (the 3 obstacle axes, the 3 robot
 axes and their 9 cross products, both signs), so it is found exactly by
 evaluating 30 candidates (no transcendental function). The seed is the pair of
 exact Lp support points in the winning direction, with matched normals. For a
-bent robot the body is cut into ``pieces`` straight boxes along its arc and the
-best ``starts`` (piece, direction) candidates are each solved; the lowest value
-among the converged ones wins (the body is not convex: Remark 5).
+bent robot the body is cut into ``pieces`` straight boxes along its arc; the best
+``starts`` (piece, direction) candidates (cut faces excluded), the best points of
+a fixed grid on the unbent surface (ranked by the obstacle's box norm) and the
+surface point below the obstacle centre are all solved, and the lowest surface
+value wins (the body is not convex: Remark 5).
 
 Everything is fixed-size and branch-free, so the kernel vmaps and jits.
 """
@@ -69,7 +71,6 @@ from . import _kernels as K
 Array = jax.Array
 
 CLIP = 0.5  # maximal Newton step per chart coordinate (the hockey stick has unit speed)
-POLISHED = 3  # bent robots: starts carried into the second Newton phase
 TOL = 1e-10  # residual norm counted as converged (residuals are O(1)-scaled)
 
 
@@ -106,7 +107,7 @@ def curve_inv(a: Array, p: Array, a0: Array, m0: Array) -> Array:
 
 
 # ----------------------------------------------------------------------------- linear algebra
-def solve_dense(m: list[list[Array]], r: list[Array]) -> list[Array]:
+def solve_dense(m: list[list[Array]], r: list[Array], barrier: bool = True) -> list[Array]:
     """Solve M x = r (small, unrolled) by Gaussian elimination with partial pivoting.
 
     Written on scalars so that, vmapped, every operation is elementwise over the
@@ -144,6 +145,10 @@ def solve_dense(m: list[list[Array]], r: list[Array]) -> list[Array]:
             for j in range(k + 1, n):
                 m[i][j] = m[i][j] - f * m[k][j]
             r[i] = r[i] - f * r[k]
+        # Materialise each reduced system: otherwise XLA fuses every later entry
+        # with its whole elimination history, once per consumer (slow to compile).
+        if barrier:
+            m, r = jax.lax.optimization_barrier((m, r))
     x = [None] * n
     for k in range(n - 1, -1, -1):
         acc = r[k]
@@ -154,9 +159,15 @@ def solve_dense(m: list[list[Array]], r: list[Array]) -> list[Array]:
 
 
 def solve_matrix(mat: Array, rhs: Array) -> Array:
-    """:func:`solve_dense` for an (n, n) array and an (n,) right-hand side."""
+    """:func:`solve_dense` for an (n, n) array and an (n,) right-hand side.
+
+    Without optimisation barriers: used on tangents (the implicit-function step),
+    where a barrier holding primal and tangent values together would not transpose.
+    """
     n = mat.shape[0]
-    x = solve_dense([[mat[i, j] for j in range(n)] for i in range(n)], [rhs[i] for i in range(n)])
+    x = solve_dense(
+        [[mat[i, j] for j in range(n)] for i in range(n)], [rhs[i] for i in range(n)], False
+    )
     return jnp.stack(x)
 
 
@@ -230,6 +241,9 @@ def _step(x, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent):
     kap = jnp.exp(lk)
     sr_, ar, mr, dar, dmr = curve(y_r, p_r, a0r, m0r)
     so_, ao, mo, dao, dmo = curve(y_o, p_o, a0o, m0o)
+    sr_, ar, mr, dar, dmr, so_, ao, mo, dao, dmo = jax.lax.optimization_barrier(
+        (sr_, ar, mr, dar, dmr, so_, ao, mo, dao, dmo)
+    )
     u = s_r * sr_ * ar
     wt = s_o * so_ * ao
     n_u = sr_ * mr / s_r
@@ -293,6 +307,7 @@ def _step(x, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent):
     c4r = K.tv(l1, wgt * alpha) - K.tv(l2, wgt * beta)
     rows.append([c4r[0], c4r[1], c4r[2], -jnp.sum(wgt * alpha * wt), -jnp.sum(wgt * beta * kn)])
     rhs.append(-e4 - jnp.sum(wgt * (alpha * e1 - beta * pe2)))
+    rows, rhs = jax.lax.optimization_barrier((rows, rhs))
     sol = solve_dense(rows, rhs)
     dyr = jnp.stack(sol[:3])
     dt, dk = sol[3], sol[4]
@@ -311,7 +326,7 @@ def _newton(x, args, iters):
         # t stays positive: the contact level of a body that does not hold the
         # obstacle centre.
         x_new = x + scale * dx
-        x_new = x_new.at[6].set(jnp.maximum(x_new[6], 0.5 * x[6]))
+        x_new = x_new.at[6].set(jnp.maximum(x_new[6], 0.1 * x[6]))
         x_new = jnp.where(jnp.all(jnp.isfinite(x_new)), x_new, x)
         return (x_new, count + (rnorm > TOL).astype(jnp.int32)), None
 
@@ -458,7 +473,16 @@ def solve_pair(
                 gu[i], w / t0, t0, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent, refine=False
             )
 
-        x0s = jnp.concatenate([x0s, jax.vmap(grid_seed)(gi)])
+        # And the surface point radially below the obstacle centre (unbent
+        # coordinates): the start for deep penetrations, where N_o is a cone.
+        uc = _bent.unbend(-K.tv(a, b), kappa_r)
+        uc = uc / jnp.maximum(K.lp_value(uc, s_r, p_r), 1e-300)
+        wc = K.mv(a, _bent.bend(uc, kappa_r)) + b
+        tc = jnp.maximum(K.lp_value(wc, s_o, p_o), t_min)
+        xc = _seed_state(
+            uc, wc / tc, tc, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent, refine=False
+        )
+        x0s = jnp.concatenate([x0s, jax.vmap(grid_seed)(gi), xc[None]])
 
     args = (a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent)
 
@@ -470,25 +494,14 @@ def solve_pair(
         return K.lp_value(K.mv(a, v) + b, s_o, p_o), u, v
 
     if bent:
-        # Phase 1: every start, half the iterations; phase 2: the start with the
-        # lowest surface value so far gets the other half.
-        n1 = max(1, iters // 2)
-        xs, _, _, _, _ = jax.vmap(lambda x0: _newton(x0, args, n1))(x0s)
-        vals1 = jax.vmap(
-            lambda x: surface_value(
-                s_r
-                * curve(x[:3], p_r, consts[0], consts[1])[0]
-                * curve(x[:3], p_r, consts[0], consts[1])[1]
-            )[0]
-        )(xs)
-        vals1 = jnp.where(jnp.isfinite(vals1), vals1, jnp.inf)
-        _, js = jax.lax.top_k(-vals1, POLISHED)
-        x2, u2, _, rn2, cnt2 = jax.vmap(lambda x0: _newton(x0, args, iters - n1))(xs[js])
-        vals2 = jax.vmap(lambda q: surface_value(q)[0])(u2)
-        ok2 = (rn2 < 1e-8) & jnp.all(jnp.isfinite(x2), axis=-1)
-        vals2 = jnp.where(jnp.isfinite(vals2), vals2, jnp.inf)
-        j = jnp.argmin(jnp.where(ok2, vals2, vals2 + 1e-6))
-        x, u, rn, cnt = x2[j], u2[j], rn2[j], cnt2[j] + n1
+        # Every start runs the full count; the lowest surface value wins, converged
+        # or not (a non-converged start still gives an achieved value).
+        xs, us, _, rns, cnts = jax.vmap(lambda x0: _newton(x0, args, iters))(x0s)
+        vals = jax.vmap(lambda q: surface_value(q)[0])(us)
+        oks = (rns < 1e-8) & jnp.all(jnp.isfinite(xs), axis=-1)
+        vals = jnp.where(jnp.isfinite(vals), vals, jnp.inf)
+        j = jnp.argmin(jnp.where(oks, vals, vals + 1e-9))
+        x, u, rn, cnt = xs[j], us[j], rns[j], cnts[j]
     else:
         x, u, v, rn, cnt = _newton(x0s[0], args, iters)
     val, u_s, v_s = surface_value(u)

@@ -52,6 +52,16 @@ Note:
     non-convex face is the concave one (Remark 5); for a regular body they are
     implied by convexity and are not emitted.
 
+Note:
+    Which corners. The paper's xi_i, chi_i are the corners of the *box*,
+    B(+-sigma_1, +-sigma_2, +-sigma_3); for finite p they lie outside the Lp body
+    it constrains, and N_j there can be lower than the true minimum over the body
+    when the closest point is near a corner: the literal inequalities then cut off
+    the correct closest point (observed at p = 200 on about 15 % of random poses,
+    by up to 0.009 in N_j). We use the corners of the Lp model,
+    B(3^(-1/p) (+-sigma)), which are body points, so the inequalities hold at the
+    global minimum by definition (:func:`model_corners`).
+
 Every kernel here is for one instance (one pose, one obstacle) and is written to
 be ``jax.vmap``-ed and differentiated with ``jax.jacfwd``;
 :func:`residuals_grid` and :func:`residuals_and_jacobian` are the vmapped twins
@@ -217,8 +227,35 @@ def _common(robot, robot_pose, obstacle, obstacle_pose, v):
     return v, a, b, n_o, n
 
 
+_CORNER_SIGNS = np.array(
+    [
+        [1, 1, 1],
+        [-1, 1, 1],
+        [-1, -1, 1],
+        [1, -1, 1],
+        [1, 1, -1],
+        [-1, 1, -1],
+        [-1, -1, -1],
+        [1, -1, -1],
+    ],
+    dtype=np.float64,
+)
+
+
+def model_corners(robot: BentCuboid) -> Array:
+    """The 8 corners of the Lp model: B(3^(-1/p) (+-s1, +-s2, +-s3)), (8, 3).
+
+    Ordered like :meth:`BentCuboid.corners` (xi_1..4 at z > 0, then chi_1..4). They
+    lie on the modelled surface (the unbent Lp sphere meets the box diagonals at
+    3^(-1/p) sigma), whereas the box corners B(+-sigma) lie outside the body.
+    """
+    scale = 3.0 ** (-1.0 / robot.p)
+    u = jnp.asarray(_CORNER_SIGNS) * (scale * robot.half_lengths)[None, :]
+    return jax.vmap(lambda q: K.bend(q, robot.curvature))(u)
+
+
 def _corner_ineq(robot, a, b, obstacle, n_o):
-    corners = robot.corners()  # (8, 3)
+    corners = model_corners(robot)  # (8, 3)
     wc = K.mm(corners, a.T) + jnp.broadcast_to(b, (8, 3))
     nc = jax.vmap(lambda x: K.lp_value(x, obstacle.half_lengths, obstacle.p))(wc)
     return nc - n_o
@@ -328,7 +365,8 @@ def paper_residuals(
     * eqn sufficient_bent1 as ``-n^T Qbar nu >= 0``;
     * eqn two_stage_inequality;
     * eqns 8_constraint_top / 8_constraint_bottom:
-      ``N_j(w(xi_i)) - N_j(w) >= 0``, ``N_j(w(chi_i)) - N_j(w) >= 0``.
+      ``N_j(w(xi_i)) - N_j(w) >= 0``, ``N_j(w(chi_i)) - N_j(w) >= 0`` at the Lp
+      model's corners (module Note).
 
     Inequalities are ordered ``sign, safety, corners`` (see :attr:`names`).
 

@@ -388,6 +388,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<dict>") -> Scenario:
             f: _real(ctx, cd[f], f"cost.{f}", 0.0, 1e6)
             for f in (
                 "translation_weight",
+                "curvature_rate_weight",
                 "time_weight",
                 "length_smoothing",
                 "curvature_smoothing",

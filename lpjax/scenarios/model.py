@@ -112,6 +112,8 @@ class CostSpec:
     + translation_weight * int |p'/L_ref|^2 dtau (spreads the motion evenly over
     tau, so that the collocation nodes cover translation as well as rotation; with
     the rotation term it makes the tau-parametrisation unique)
+    + curvature_rate_weight * int (dkappa/dtau)^2 dtau (bendable robots: spreads a bend
+    over several nodes, where it would otherwise be squeezed between two of them)
     + time_weight * T_f.
 
     ``length_smoothing`` (relative to the start-goal distance) and
@@ -123,6 +125,7 @@ class CostSpec:
     curvature_weight: float = 0.0
     rotation_weight: float = 0.01
     translation_weight: float = 0.1
+    curvature_rate_weight: float = 0.01
     time_weight: float = 0.0
     length_smoothing: float = 0.01
     curvature_smoothing: float = 0.01

@@ -241,7 +241,13 @@ def solve_ipopt(
         args["lam_g0"] = -np.concatenate([ye, yi])
         args["lam_x0"] = -z
         if warm:
+            # A warm start from a (near-)solution: keep the point and multipliers where
+            # they are (IPOPT's default pushes of 1e-3 and mu_init = 0.1 move the
+            # iterate far enough to fall into a different local optimum).
             ipopt_opts["warm_start_init_point"] = "yes"
+            for key in ("bound_push", "mult_bound_push", "slack_bound_push"):
+                ipopt_opts[f"warm_start_{key}"] = 1e-9
+            ipopt_opts.setdefault("mu_init", 1e-6)
     ipopt_opts.update(o.extra)
     solver = ca.nlpsol(
         "lpjax_ipopt",

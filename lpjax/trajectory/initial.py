@@ -111,17 +111,17 @@ def surface_margins(tr: Transcription, states: Array, p: Any, grid: int = 6) -> 
     rs = tr.scenario.robot.shape
     unit = jnp.asarray(_unit_surface(grid, 8.0))  # a rounded cube: samples only
     robot = tr.robot_shape(0.0, jnp.minimum(p, rs.p))
-    u = unit * robot.half_lengths  # (S, 3) unbent body-frame samples
+    u = unit * robot.half_lengths[None, :]  # (S, 3) unbent body-frame samples
     obstacles = [tr.obstacle(j, jnp.minimum(p, tr._obs[j]["p"])) for j in range(tr.n_obs)]
 
     def one(state: Array) -> Array:
         q = quat_normalize(state[3:7])
         v = jax.vmap(lambda ui: bend(ui, state[7]))(u) if tr.bendable else u
-        world = jax.vmap(lambda vi: quat_rotate(q, vi))(v) + state[:3]
+        world = jax.vmap(lambda vi: quat_rotate(q, vi))(v) + state[None, :3]
         out = []
         for obs, opose in obstacles:
             qc = quat_conjugate(opose.quaternion)
-            w = jax.vmap(lambda d, qc=qc: quat_rotate(qc, d))(world - opose.position)
+            w = jax.vmap(lambda d, qc=qc: quat_rotate(qc, d))(world - opose.position[None, :])
             out.append(lp_norm(w, jnp.broadcast_to(obs.half_lengths, w.shape), obs.p))
         return jnp.stack(out)
 
@@ -265,7 +265,7 @@ def _penalty_runner(
             z, st = carry
             _, gr = vg(z)
             upd, st = opt.update(gr, st, z)
-            z = jnp.clip(optax.apply_updates(z, upd), lo_j, hi_j)
+            z = jnp.clip(optax.apply_updates(z, upd), lo_j[None, :], hi_j[None, :])
             return (z, st), None
 
         (z, _), _ = jax.lax.scan(body, (Z, opt.init(Z)), None, length=o.steps)

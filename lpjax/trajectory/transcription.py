@@ -200,6 +200,8 @@ class Transcription:
         p_min: smallest p the NLP will be solved at (continuation); the curvature
             bound is intersected with the valid range of the *largest* (enclosing)
             body over the stages, i.e. at ``p_min``.
+        nodes: explicit collocation times (strictly increasing, 0 ... 1), e.g. after
+            nodes were inserted where the dense check failed (default: uniform).
 
     Attributes:
         nlp: the :class:`lpjax.solvers.nlp.NLP` (``f, c_eq, c_in`` take ``(x, params)``).
@@ -219,9 +221,18 @@ class Transcription:
         degree: int | None = None,
         constraint_form: str | None = None,
         p_min: float | None = None,
+        nodes: Any = None,
     ) -> None:
         pl = scenario.planner
         self.scenario = scenario
+        if nodes is not None:
+            t = np.asarray(nodes, dtype=np.float64).reshape(-1)
+            if t.size < 2 or t[0] != 0.0 or t[-1] != 1.0 or np.any(np.diff(t) <= 0):
+                raise ValueError(
+                    "nodes: expected strictly increasing collocation times from 0 to 1, "
+                    f"got {t.size} values"
+                )
+            collocation = t.size
         self.n_nodes = int(pl.collocation if collocation is None else collocation)
         self.degree = int(pl.degree if degree is None else degree)
         self.n_ctrl = int(pl.control_points if control_points is None else control_points)
@@ -254,7 +265,7 @@ class Transcription:
             has_lambda=self.form == "multiplier",
         )
         self.spline = BSpline.uniform(self.n_ctrl, self.degree)
-        self.tau = np.linspace(0.0, 1.0, self.n_nodes)
+        self.tau = np.linspace(0.0, 1.0, self.n_nodes) if nodes is None else t
         h = np.diff(self.tau)
         self.node_weights = np.concatenate([h, [0.0]]) / 2 + np.concatenate([[0.0], h]) / 2
         self._b0 = self.spline.basis(self.tau, 0)
@@ -348,6 +359,7 @@ class Transcription:
             ).copy(),
             "rotation_weight": np.asarray(float(cost.rotation_weight)),
             "translation_weight": np.asarray(float(getattr(cost, "translation_weight", 0.0))),
+            "curvature_rate_weight": np.asarray(float(getattr(cost, "curvature_rate_weight", 0.0))),
             "curvature_weight": np.asarray(float(cost.curvature_weight)),
             "quat_weight": np.asarray(float(getattr(cost, "quaternion_weight", 1.0))),
             "eps_length": np.asarray(float(getattr(cost, "length_smoothing", 1e-2)) * self.L_ref),
@@ -509,12 +521,16 @@ class Transcription:
         length = jnp.sum(w * jnp.sqrt(jnp.sum(dp * dp, axis=-1) + prm["eps_length"] ** 2))
         wt = jax.vmap(body_rates)(q, dq)
         rot = prm["rotation_weight"] * jnp.sum(w * jnp.sum(wt * wt, axis=-1))
-        rot = rot + prm["translation_weight"] * jnp.sum(w * jnp.sum(dp * dp, axis=-1)) / (
-            self.L_ref**2
-        )
+        trans = prm["translation_weight"] * jnp.sum(w * jnp.sum(dp * dp, axis=-1)) / self.L_ref**2
         qq = jnp.sum(q * q, axis=-1) - 1.0
         quat = prm["quat_weight"] * jnp.sum(w * qq * qq)
-        terms = {"length": length, "rotation": rot, "quaternion": quat}
+        terms = {"length": length, "rotation": rot, "translation": trans, "quaternion": quat}
+        if self.bendable:
+            # bending-rate regulariser: with the time scale free, a change of kappa
+            # while the robot stands still costs nothing in int |kappa| dt, so without
+            # it the bend would be squeezed between two nodes (unchecked shapes)
+            dk = self._q1.evaluate(u["K"])
+            terms["curvature_rate"] = prm["curvature_rate_weight"] * jnp.sum(w * dk * dk)
         # proximal term on the auxiliary closest points (see default_params)
         dv = u["v"] - prm["v_ref"]
         terms["proximal"] = prm["proximal_weight"] * jnp.sum(dv * dv) / self.n_nodes
@@ -596,6 +612,26 @@ class Transcription:
                 dep = np.unique(np.concatenate([d, d0, lay.index("s")[i : i + 1]]))
                 in_rows += [dep] * 8
         return eq_rows, in_rows
+
+    def row_nodes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Node index of every equality row, inequality row and variable (-1: splines).
+
+        Rows of one node come in the same order for every transcription of a scenario,
+        so multipliers can be carried over when nodes are inserted.
+        """
+        N, M = self.n_nodes, self.n_obs
+        nodes = np.arange(N)
+        eq = np.concatenate([np.repeat(nodes, 2), np.repeat(nodes, 4 * M)])
+        parts = [np.repeat(nodes, self.n_col_ineq * M)]
+        if self.time_variable:
+            parts.append(np.repeat(nodes, 8))
+        ineq = np.concatenate(parts)
+        var = np.full(self.layout.n, -1)
+        for name in ("s", "v", "lam"):
+            if name in self.layout.slices:
+                idx = self.layout.index(name)
+                var[idx.reshape(N, -1)] = nodes[:, None]
+        return eq, ineq, var
 
     @staticmethod
     def _pattern(rows: list[np.ndarray], n: int) -> sp.csc_matrix:

@@ -1,0 +1,423 @@
+"""lpjax.collision.clearance against independent computations.
+
+* dense brute-force sampling of the robot surface (the solver must never be
+  beaten by a sample, and must be within the sampling resolution of the best);
+* an optax two-stage reference (Adam on the unbent coordinates, re-projected
+  onto the Lp sphere after every step) for the closest point;
+* central finite differences for the gradients (poses, half-lengths, curvature
+  including |kappa| < 1e-9 and exactly 0, obstacle half-lengths);
+* exact containment cases (obstacle centre in the robot: value 0);
+* batching, chunking, jit without recompilation, sharding across two CPU
+  devices (subprocess), and bad input.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from scipy.spatial.transform import Rotation
+
+import lpjax
+from lpjax._pytree import build
+from lpjax.collision import Clearance, clearance
+
+OBSTACLE_HL = np.array([10.0, 2.0, 5.0])
+
+
+def random_poses(n, seed, scale=(14.0, 7.0, 9.0)):
+    rng = np.random.default_rng(seed)
+    rot = Rotation.random(n, random_state=seed)
+    pos = rng.uniform(-1.0, 1.0, (n, 3)) * np.asarray(scale)
+    return rot.as_matrix(), pos, rot.as_quat()[:, [3, 0, 1, 2]]
+
+
+def brute_force(robot, rot, pos, obstacle, n=40):
+    """min over surface samples of N_o, and the argmin sample, per pose."""
+    pts = robot.surface_points(n)
+
+    def one(r, t):
+        w = pts @ r.T + t[None, :]
+        vals = lpjax.lp_norm(w, jnp.broadcast_to(obstacle.half_lengths, w.shape), obstacle.p)
+        i = jnp.argmin(vals)
+        return vals[i], pts[i]
+
+    v, x = jax.jit(jax.vmap(one))(jnp.asarray(rot), jnp.asarray(pos))
+    return np.asarray(v), np.asarray(x)
+
+
+def sampling_slack(robot, obstacle, n):
+    """Upper bound of (best sample - true min): Lipschitz constant x half the spacing."""
+    s = np.asarray(robot.half_lengths)
+    spacing = 2.0 * s.max() / (n - 1) * (1.0 + abs(float(getattr(robot, "curvature", 0.0))))
+    lip = np.linalg.norm(1.0 / np.asarray(obstacle.half_lengths))
+    return lip * spacing * np.sqrt(2.0) / 2.0
+
+
+@pytest.fixture(scope="module")
+def poses256():
+    return random_poses(256, seed=11)
+
+
+def test_regular_matches_brute_force(poses256):
+    rot, pos, quat = poses256
+    # p is a traced leaf: four exponents in one batch (64 poses each), one compile.
+    p = np.repeat([2.0, 8.0, 200.0, 1000.0], 64)
+    robot = build(lpjax.Cuboid, half_lengths=jnp.array([2.0, 1.0, 1.0]), p=jnp.asarray(p))
+    obstacle = build(lpjax.Cuboid, half_lengths=jnp.asarray(OBSTACLE_HL), p=jnp.asarray(p))
+    res = clearance(robot, lpjax.Pose(pos, quat), obstacle, lpjax.Pose(np.zeros(3)))
+    assert isinstance(res, Clearance)
+    v = np.asarray(res.value)
+    assert np.all(np.isfinite(v)) and np.all(np.asarray(res.converged))
+    pt = np.asarray(res.point)
+    for k, pk in enumerate([2.0, 8.0, 200.0, 1000.0]):
+        sl = slice(64 * k, 64 * (k + 1))
+        rob_k = lpjax.Cuboid((2.0, 1.0, 1.0), pk)
+        obs_k = lpjax.Cuboid(OBSTACLE_HL, pk)
+        bv, _ = brute_force(rob_k, rot[sl], pos[sl], obs_k)
+        vk = v[sl]
+        out = vk > 0.0
+        # Never beaten by a surface sample, never further than the sampling resolution.
+        assert np.all(vk[out] <= bv[out] + 1e-9), pk
+        assert np.all(vk[out] >= bv[out] - sampling_slack(rob_k, obs_k, 40)), pk
+        # The returned point is on the robot surface and attains the value.
+        np.testing.assert_allclose(np.asarray(rob_k.level(pt[sl]))[out], 1.0, atol=1e-9)
+        w = np.einsum("nij,nj->ni", rot[sl], pt[sl]) + pos[sl]
+        np.testing.assert_allclose(np.asarray(obs_k.level(w)), vk, rtol=1e-12, atol=1e-12)
+
+
+def test_bent_matches_brute_force(poses256):
+    rot, pos, quat = poses256
+    kappas = [0.0, 3e-10, 0.3, -0.5]
+    kappa = np.repeat(kappas, 64)
+    robot = build(
+        lpjax.BentCuboid,
+        half_lengths=jnp.array([5.0, 1.0, 1.0]),
+        curvature=jnp.asarray(kappa),
+        p=jnp.asarray(200.0),
+    )
+    obstacle = lpjax.Cuboid(OBSTACLE_HL, 200.0)
+    res = clearance(robot, lpjax.Pose(pos, quat), obstacle, lpjax.Pose(np.zeros(3)))
+    v = np.asarray(res.value)
+    assert np.all(np.isfinite(v))
+    for k, kk in enumerate(kappas):
+        sl = slice(64 * k, 64 * (k + 1))
+        rob_k = lpjax.BentCuboid((5.0, 1.0, 1.0), kk, 200.0)
+        bv, _ = brute_force(rob_k, rot[sl], pos[sl], obstacle, n=60)
+        vk = v[sl]
+        out = vk > 0.0
+        slack = sampling_slack(rob_k, obstacle, 60)
+        # Never below the sampled minimum by more than the sampling resolution.
+        assert np.all(vk[out] >= bv[out] - slack)
+        # The bent body is not convex (Remark 5): the multi-start solve finds the
+        # global minimum on all but about 1 % of random poses (measured: 0.9 % at
+        # kappa = 0.3 over 1000 poses); there it returns a local one, at most 0.1
+        # above (measured 0.07). Straight (kappa ~ 0) bodies: always the global one.
+        not_beaten = vk[out] <= bv[out] + 1e-9
+        assert np.all(vk[out] <= bv[out] + 0.1)
+        if abs(kk) < 1e-9:
+            assert np.all(not_beaten)
+        else:
+            assert not_beaten.mean() >= 0.95, (kk, not_beaten.mean())
+
+
+def optax_reference(robot, rot, pos, obstacle, u0, steps=3000):
+    """Two-stage reference: Adam on unbent coordinates, re-projected onto the Lp sphere.
+
+    Vectorised over poses (rot (n, 3, 3), pos (n, 3), u0 (n, 3)); returns the values
+    and the robot-frame points.
+    """
+    bent = isinstance(robot, lpjax.BentCuboid)
+    sr, pr = robot.half_lengths, robot.p
+    sched = optax.exponential_decay(3e-2, steps, 1e-3)
+    opt = optax.adam(sched)
+
+    def project(u):
+        return u / lpjax.lp_norm(u, sr, pr)
+
+    def one(r, t, u0):
+        def objective(u):
+            v = robot.bend(project(u)) if bent else project(u)
+            return obstacle.level(r @ v + t)
+
+        def step(carry, _):
+            u, state = carry
+            g = jax.grad(objective)(u)
+            upd, state = opt.update(g, state, u)
+            return (project(optax.apply_updates(u, upd)), state), None
+
+        (u, _), _ = jax.lax.scan(step, (u0, opt.init(u0)), None, length=steps)
+        return objective(u), robot.bend(u) if bent else u
+
+    v, x = jax.jit(jax.vmap(one))(jnp.asarray(rot), jnp.asarray(pos), jnp.asarray(u0))
+    return np.asarray(v), np.asarray(x)
+
+
+@pytest.mark.parametrize("bent", [False, True])
+def test_closest_point_matches_optax_reference(bent):
+    rot, pos, quat = random_poses(256, seed=5)
+    p = 12.0  # a smooth model, so that first-order Adam converges to ~1e-6
+    if bent:
+        robot = lpjax.BentCuboid((5.0, 1.0, 1.0), 0.2, p)
+    else:
+        robot = lpjax.Cuboid((2.0, 1.0, 1.0), p)
+    obstacle = lpjax.Cuboid(OBSTACLE_HL, p)
+    res = clearance(robot, lpjax.Pose(pos, quat), obstacle, lpjax.Pose(np.zeros(3)))
+    bv, bx = brute_force(robot, rot, pos, obstacle, n=30)
+    u0 = np.asarray(robot.unbend(bx)) if bent else bx
+    rv, rx = optax_reference(robot, rot, pos, obstacle, u0)
+    v = np.asarray(res.value)
+    outside = v > 0.0
+    assert outside.sum() >= 200
+    agree = np.abs(v - rv) < 1e-4
+    if bent:
+        # Non-convex body: ~1 % of poses end in a local minimum (see the brute-force
+        # test); the reference, started from the best sample, may find a better one.
+        assert agree[outside].mean() >= 0.975, agree[outside].mean()
+        assert np.all(v[outside] <= rv[outside] + 0.1)
+    else:
+        assert np.all(v[outside] <= rv[outside] + 1e-7)
+        assert np.all(agree[outside])
+    # Points agree where the reference reached the same value (a well-defined minimiser).
+    same = outside & (np.abs(v - rv) < 1e-6)
+    assert same.sum() >= 150
+    dist = np.linalg.norm(np.asarray(res.point) - rx, axis=-1)
+    assert np.all(dist[same] < 5e-2), dist[same].max()
+
+
+def test_containment_cases():
+    robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
+    obstacle = lpjax.Cuboid((10.0, 2.0, 5.0), 200.0)
+    big_robot = lpjax.Cuboid((20.0, 20.0, 20.0), 200.0)
+    poses = lpjax.Pose(
+        np.array([[0.0, 0.0, 0.0], [3.0, 0.5, 1.0], [0.0, 0.0, 0.0], [50.0, 0.0, 0.0]]),
+        Rotation.random(4, random_state=1).as_quat()[:, [3, 0, 1, 2]],
+    )
+    # coincident centres / obstacle centre inside the robot: exactly 0 at c_o
+    r = clearance(big_robot, poses, obstacle, lpjax.Pose(np.zeros(3)))
+    np.testing.assert_array_equal(np.asarray(r.value)[:3], 0.0)
+    c_o = np.asarray(poses.apply_inverse(np.zeros(3)))
+    np.testing.assert_allclose(np.asarray(r.point)[:3], c_o[:3], atol=1e-12)
+    assert np.all(np.asarray(r.converged)[:3])
+    # small robot whose centre is inside the obstacle: value < 1 (deep penetration)
+    r2 = clearance(robot, poses, obstacle, lpjax.Pose(np.zeros(3)))
+    v = np.asarray(r2.value)
+    assert v[0] == 0.0  # coincident centres
+    assert 0.0 < v[1] < 1.0
+    assert v[3] > 1.0
+    centre_value = float(obstacle.level(np.array([3.0, 0.5, 1.0])))
+    assert v[1] <= centre_value
+
+
+def test_touching_and_extreme_inputs_are_finite():
+    obstacle = lpjax.Cuboid((10.0, 2.0, 5.0), 200.0)
+    robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
+    # face-to-face touching along y: robot centre at y = 3
+    touch = clearance(robot, lpjax.Pose([0.0, 3.0, 0.0]), obstacle, lpjax.Pose(np.zeros(3)))
+    np.testing.assert_allclose(float(touch.value), 1.0, atol=1e-9)
+    # p from 2 to 1000 on the robot and the obstacle, random poses incl. deep ones
+    rot, pos, quat = random_poses(256, seed=2, scale=(3.0, 3.0, 3.0))
+    for p_r, p_o in [(2.0, 1000.0), (1000.0, 2.0), (1000.0, 1000.0), (2.0, 2.0)]:
+        r = clearance(
+            lpjax.Cuboid((2.0, 1.0, 1.0), p_r),
+            lpjax.Pose(pos, quat),
+            lpjax.Cuboid((10.0, 2.0, 5.0), p_o),
+            lpjax.Pose(np.zeros(3)),
+        )
+        for leaf in (r.value, r.point, r.multiplier):
+            assert np.all(np.isfinite(np.asarray(leaf)))
+    # spheres and ellipsoids as obstacles
+    r = clearance(robot, lpjax.Pose(pos, quat), lpjax.Sphere(1.5), lpjax.Pose([0.5, 0.0, 0.0]))
+    assert np.all(np.isfinite(np.asarray(r.value)))
+
+
+def _outputs_fn(bent):
+    def f(params):
+        pos, quat, hl, kappa, opos, ohl = params
+        if bent:
+            robot = build(lpjax.BentCuboid, half_lengths=hl, curvature=kappa, p=jnp.array(200.0))
+        else:
+            robot = build(lpjax.Cuboid, half_lengths=hl, p=jnp.array(200.0))
+        obstacle = build(lpjax.Cuboid, half_lengths=ohl, p=jnp.array(200.0))
+        rp = build(lpjax.Pose, position=pos, quaternion=quat)
+        op = build(lpjax.Pose, position=opos, quaternion=jnp.array([1.0, 0.0, 0.0, 0.0]))
+        r = clearance(robot, rp, obstacle, op)
+        return jnp.concatenate([r.value[None], r.point, r.multiplier[None]])
+
+    return f
+
+
+def _central_difference(f, params, h=1e-6):
+    out = []
+    for li, leaf in enumerate(params):
+        x = np.asarray(leaf, float)
+        cols = []
+        for idx in np.ndindex(x.shape):
+            xp, xm = x.copy(), x.copy()
+            xp[idx] += h
+            xm[idx] -= h
+            pp, pm = list(params), list(params)
+            pp[li], pm[li] = jnp.asarray(xp), jnp.asarray(xm)
+            cols.append((np.asarray(f(tuple(pp))) - np.asarray(f(tuple(pm)))) / (2 * h))
+        out.append(np.stack(cols, axis=-1).reshape((-1,) + x.shape))
+    return out
+
+
+def _params(bent, kappa):
+    quat = np.asarray(lpjax.Pose.from_axis_angle((1.0, 2.0, 0.5), 0.7).quaternion)
+    return (
+        jnp.array([6.0, 3.5, 2.0]),
+        jnp.asarray(quat),
+        jnp.array([5.0, 1.0, 1.0]) if bent else jnp.array([2.0, 1.0, 1.0]),
+        jnp.asarray(kappa),
+        jnp.array([0.3, -0.2, 0.1]),
+        jnp.asarray(OBSTACLE_HL),
+    )
+
+
+def test_value_gradient_reverse_mode_matches_finite_differences():
+    f = _outputs_fn(False)
+    params = _params(False, 0.0)
+    grad = jax.grad(lambda q: f(q)[0])(params)
+    fd = _central_difference(f, params)
+    for g, d in zip(grad, fd, strict=True):
+        np.testing.assert_allclose(np.asarray(g), d[0], atol=2e-8, rtol=1e-6)
+
+
+@pytest.mark.parametrize("kappa", [0.3, -2e-10, 0.0])
+def test_bent_tangents_match_finite_differences(kappa):
+    """value, point and multiplier tangents (custom_jvp: envelope + IFT) vs central FD,
+    for every pose and shape parameter, curvature near and exactly 0 included."""
+    f = _outputs_fn(True)
+    params = _params(True, kappa)
+    jac = jax.jacfwd(f)(params)
+    fd = _central_difference(f, params)
+    for j, d in zip(jac, fd, strict=True):
+        j = np.asarray(j).reshape(d.shape)
+        np.testing.assert_allclose(j[0], d[0], atol=2e-8, rtol=1e-6)  # value
+        np.testing.assert_allclose(j[1:], d[1:], atol=2e-6, rtol=1e-4)  # point, multiplier
+    assert abs(float(np.asarray(jac[3])[0])) > 1e-3  # d value / d curvature is not trivial
+
+
+def test_batch_broadcasting_matches_single_calls():
+    robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
+    rng = np.random.default_rng(0)
+    rp = lpjax.Pose(
+        rng.normal(size=(3, 1, 3)) * 6,
+        Rotation.random(3, random_state=0).as_quat()[:, None, [3, 0, 1, 2]],
+    )
+    op = lpjax.Pose(
+        rng.normal(size=(2, 3)), Rotation.random(2, random_state=1).as_quat()[:, [3, 0, 1, 2]]
+    )
+    obstacles = build(
+        lpjax.Cuboid,
+        half_lengths=jnp.array([[10.0, 2.0, 5.0], [3.0, 3.0, 1.0]]),
+        p=jnp.array([200.0, 8.0]),
+    )
+    r = clearance(robot, rp, obstacles, op)
+    assert r.value.shape == (3, 2) and r.point.shape == (3, 2, 3)
+    for i in range(3):
+        for j in range(2):
+            single = clearance(
+                robot,
+                lpjax.Pose(rp.position[i, 0], rp.quaternion[i, 0]),
+                lpjax.Cuboid(obstacles.half_lengths[j], obstacles.p[j]),
+                lpjax.Pose(op.position[j], op.quaternion[j]),
+            )
+            assert single.value.shape == ()
+            np.testing.assert_allclose(float(r.value[i, j]), float(single.value), rtol=1e-12)
+
+
+def test_chunking_and_jit_without_recompilation():
+    rot, pos, quat = random_poses(256, seed=4)
+    robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
+    obstacle = lpjax.Cuboid(OBSTACLE_HL, 200.0)
+    full = clearance(robot, lpjax.Pose(pos, quat), obstacle, lpjax.Pose(np.zeros(3)))
+    chunked = clearance(
+        robot, lpjax.Pose(pos, quat), obstacle, lpjax.Pose(np.zeros(3)), chunk_size=64
+    )
+    np.testing.assert_allclose(np.asarray(chunked.value), np.asarray(full.value), rtol=1e-12)
+
+    @jax.jit
+    def run(position, p):
+        rb = build(lpjax.Cuboid, half_lengths=jnp.array([2.0, 1.0, 1.0]), p=p)
+        return clearance(rb, lpjax.Pose(position, quat), obstacle, lpjax.Pose(jnp.zeros(3))).value
+
+    v1 = run(jnp.asarray(pos), jnp.asarray(200.0))
+    np.testing.assert_allclose(np.asarray(v1), np.asarray(full.value), rtol=1e-12)
+    before = run._cache_size()
+    run(jnp.asarray(pos) + 0.5, jnp.asarray(50.0))  # new values, same shapes: no compile
+    assert run._cache_size() == before
+
+
+def test_sharded_batch_matches_unsharded():
+    code = textwrap.dedent(
+        """
+        import numpy as np, jax, jax.numpy as jnp
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+        from scipy.spatial.transform import Rotation
+        import lpjax
+        from lpjax.collision import clearance
+        assert len(jax.devices()) == 2
+        rng = np.random.default_rng(0)
+        n = 64
+        pos = rng.uniform(-8, 8, (n, 3))
+        quat = Rotation.random(n, random_state=0).as_quat()[:, [3, 0, 1, 2]]
+        robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
+        obstacle = lpjax.Cuboid((10.0, 2.0, 5.0), 200.0)
+        ref = clearance(robot, lpjax.Pose(pos, quat), obstacle, lpjax.Pose(np.zeros(3))).value
+        mesh = Mesh(np.array(jax.devices()), ("pairs",))
+        sh = NamedSharding(mesh, PartitionSpec("pairs"))
+        p_s = jax.device_put(jnp.asarray(pos), sh)
+        q_s = jax.device_put(jnp.asarray(quat), sh)
+        def run(p, q):
+            return clearance(robot, lpjax.Pose(p, q), obstacle, lpjax.Pose(jnp.zeros(3))).value
+        out = jax.jit(run)(p_s, q_s)
+        np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=1e-12)
+        print("OK", out.sharding)
+        """
+    )
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "OK" in proc.stdout
+
+
+def test_bad_input_raises_clear_errors():
+    robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
+    obstacle = lpjax.Cuboid(OBSTACLE_HL, 200.0)
+    with pytest.raises(ValueError, match="robot_pose.position batch \\(3,\\).*obstacle_pose"):
+        clearance(robot, lpjax.Pose(np.zeros((3, 3))), obstacle, lpjax.Pose(np.zeros((2, 3))))
+    bad_pose = build(
+        lpjax.Pose, position=jnp.array([np.nan, 0.0, 0.0]), quaternion=jnp.array([1.0, 0, 0, 0])
+    )
+    with pytest.raises(ValueError, match="robot_pose.position"):
+        clearance(robot, bad_pose, obstacle, lpjax.Pose(np.zeros(3)))
+    with pytest.raises(ValueError, match="obstacle: expected lpjax.Cuboid"):
+        clearance(
+            robot,
+            lpjax.Pose(np.zeros(3)),
+            lpjax.BentCuboid((5, 1, 1), 0.2),
+            lpjax.Pose(np.zeros(3)),
+        )
+    with pytest.raises(ValueError, match="robot: expected"):
+        clearance("box", lpjax.Pose(np.zeros(3)), obstacle, lpjax.Pose(np.zeros(3)))
+    with pytest.raises(ValueError, match="robot_pose: expected an lpjax.Pose"):
+        clearance(robot, np.zeros(3), obstacle, lpjax.Pose(np.zeros(3)))
+    with pytest.raises(ValueError, match="p >= 2|2 <= p"):
+        clearance(
+            lpjax.Cuboid((2, 1, 1), 1.5), lpjax.Pose(np.zeros(3)), obstacle, lpjax.Pose(np.zeros(3))
+        )
+    with pytest.raises(ValueError, match="chunk_size"):
+        clearance(robot, lpjax.Pose(np.zeros(3)), obstacle, lpjax.Pose(np.zeros(3)), chunk_size=0)

@@ -1,0 +1,284 @@
+"""lpjax.planner.plan on the paper's two experiments, checked against independent oracles.
+
+* coal: exact distances between the *real* boxes (rigid robot: coal.Box; bendable robot:
+  a fine triangle mesh of the real bent box, coal.BVHModelOBBRSS) at every dense sample;
+* the control bounds of the paper, on the returned trajectory;
+* the behaviour the paper reports (section VII), measured on the trajectory.
+
+Each scenario is planned once per module (fixtures); the plans take most of this
+file's run time (compilation of the NLP derivatives and of the clearance solver).
+"""
+
+import json
+import math
+
+import coal
+import numpy as np
+import pytest
+
+from lpjax.geometry.shapes import BentCuboid
+from lpjax.planner import PlanResult, continuation_schedule, plan
+from lpjax.scenarios import load_scenario
+from lpjax.se3 import quat_to_matrix
+
+
+@pytest.fixture(scope="module")
+def rigid():
+    return plan(load_scenario("paper-rigid"), verbose=False)
+
+
+@pytest.fixture(scope="module")
+def bendable():
+    return plan(load_scenario("paper-bendable"), verbose=False)
+
+
+def _rot(q):
+    return np.asarray(quat_to_matrix(np.asarray(q, dtype=np.float64)))
+
+
+def _box_mesh(hl, kappa, n_long=80, n_short=6):
+    """Triangle mesh of the real bent box B([-s1, s1] x [-s2, s2] x [-s3, s3]).
+
+    Returns (vertices, triangles, sagitta): the largest chord-to-arc gap of the mesh
+    (convex faces lie up to that far inside the real surface).
+    """
+    hl = np.asarray(hl, dtype=np.float64)
+    body = BentCuboid(hl, kappa, 200.0)
+    verts, tris = [], []
+    axes_n = {0: n_long, 1: n_short, 2: n_short}
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            a1, a2 = [i for i in range(3) if i != axis]
+            s1 = np.linspace(-1, 1, axes_n[a1] + 1)
+            s2 = np.linspace(-1, 1, axes_n[a2] + 1)
+            g1, g2 = np.meshgrid(s1, s2, indexing="ij")
+            u = np.zeros(g1.shape + (3,))
+            u[..., axis] = sign * hl[axis]
+            u[..., a1] = g1 * hl[a1]
+            u[..., a2] = g2 * hl[a2]
+            v = np.asarray(body.bend(u)).reshape(-1, 3)
+            base = sum(len(x) for x in verts)
+            n1, n2 = g1.shape
+            idx = base + np.arange(n1 * n2).reshape(n1, n2)
+            for i in range(n1 - 1):
+                for j in range(n2 - 1):
+                    tris.append([idx[i, j], idx[i + 1, j], idx[i + 1, j + 1]])
+                    tris.append([idx[i, j], idx[i + 1, j + 1], idx[i, j + 1]])
+            verts.append(v)
+    r_out = 1.0 / max(abs(kappa), 1e-12) + hl[1]
+    dtheta = 2 * hl[0] * abs(kappa) / n_long
+    sagitta = r_out * (1 - math.cos(dtheta / 2)) if abs(kappa) > 1e-12 else 0.0
+    return np.concatenate(verts), np.asarray(tris, dtype=np.int64), sagitta
+
+
+def _coal_mesh(verts, tris):
+    m = coal.BVHModelOBBRSS()
+    m.beginModel(len(tris), len(verts))
+    m.addSubModel(verts, tris)
+    m.endModel()
+    return m
+
+
+def _real_distances(result: PlanResult, step: int = 1):
+    """coal distance between the real robot and each real obstacle at the dense samples."""
+    sc = result.scenario
+    tr = result.trajectory
+    obstacles = [
+        (coal.Box(*map(float, 2 * np.asarray(o.shape.half_lengths))), o.pose) for o in sc.obstacles
+    ]
+    out = []
+    worst_sagitta = 0.0
+    for k in range(0, tr.t.size, step):
+        ta = coal.Transform3s(_rot(tr.quaternion[k]), np.asarray(tr.position[k], float))
+        if sc.robot.bendable:
+            v, t, sag = _box_mesh(sc.robot.shape.half_lengths, float(tr.curvature[k]))
+            geom = _coal_mesh(v, t)
+            worst_sagitta = max(worst_sagitta, sag)
+        else:
+            geom = coal.Box(*map(float, 2 * np.asarray(sc.robot.shape.half_lengths)))
+        row = []
+        for box, pose in obstacles:
+            tb = coal.Transform3s(_rot(pose.quaternion), np.asarray(pose.position, float))
+            req, res = coal.DistanceRequest(), coal.DistanceResult()
+            row.append(coal.distance(geom, ta, box, tb, req, res))
+        out.append(row)
+    return np.asarray(out), worst_sagitta
+
+
+# ----------------------------------------------------------------------------- cheap
+def test_continuation_schedule_ratios():
+    s = continuation_schedule((4.0, 6.0, 10.0, 14.0, 20.0), 20.0)
+    assert s[0] == 4.0 and s[-1] == 20.0
+    assert all(b / a <= 1.5 + 1e-12 for a, b in zip(s, s[1:], strict=False))
+    assert continuation_schedule((4.0,), 100.0)[-1] == 100.0
+    # 10 / 4 = 2.5 needs three steps of ratio 2.5^(1/3) = 1.357 (two would be 1.58 > 1.5)
+    np.testing.assert_allclose(
+        continuation_schedule((4.0, 50.0), 10.0), [4.0 * 2.5 ** (i / 3) for i in range(4)]
+    )
+    with pytest.raises(ValueError, match="p"):
+        continuation_schedule((4.0,), float("nan"))
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"solver": "newton"}, "solver"),
+        ({"time_limit": -1.0}, "time_limit"),
+        ({"p": 1.0}, "p"),
+        ({"collocation": 2}, "collocation"),
+        ({"initial_guess": "line"}, "initial_guess"),
+    ],
+)
+def test_bad_arguments_raise_before_any_work(kw, match):
+    with pytest.raises(ValueError, match=match):
+        plan(load_scenario("paper-rigid"), verbose=False, **kw)
+    with pytest.raises(ValueError, match="scenario"):
+        plan("paper-rigid", verbose=False)
+
+
+# ----------------------------------------------------------------------------- rigid
+def test_rigid_solves_from_the_straight_line(rigid):
+    r = rigid
+    assert r.status == "solved", r.message
+    assert r.kkt_residual <= r.scenario.planner.tolerance
+    assert r.max_violation <= r.scenario.planner.tolerance
+    assert r.dense_min_clearance >= 1.0
+    # the enclosing Lp models were used and are reported with the p actually used
+    assert "enclosing" in r.shape_models["robot"] and "p_used" in r.shape_models
+    # a detour: longer than the straight line, shorter than going around the far side
+    d = np.linalg.norm(np.subtract(r.scenario.goal.position, r.scenario.start.position))
+    assert d < r.path_length < 1.8 * d
+
+
+def test_rigid_real_boxes_do_not_collide(rigid):
+    dist, _ = _real_distances(rigid)
+    assert dist.min() > 0.0, dist.min()
+
+
+def test_rigid_controls_within_the_paper_bounds(rigid):
+    tr = rigid.trajectory
+    assert np.all(np.abs(tr.speed) <= 30.0 * (1 + 1e-9))
+    assert np.all(np.abs(tr.omega) <= math.pi / 2 * (1 + 1e-9))
+    assert rigid.final_time == pytest.approx(tr.t[-1])
+    # the kinematics hold: the velocity is along e0 up to the transcription error
+    lat = np.linalg.norm(tr.lateral, axis=1)
+    assert np.max(lat) < 0.05 * 30.0
+    # start and goal poses are met
+    np.testing.assert_allclose(tr.position[0], rigid.scenario.start.position, atol=1e-12)
+    np.testing.assert_allclose(tr.position[-1], rigid.scenario.goal.position, atol=1e-12)
+    assert tr.t.size >= 10 * rigid.collocation.t.size
+
+
+def _rotation_vs_distance(result):
+    tr = result.trajectory
+    dt = np.diff(tr.t)
+    ds = np.abs(tr.speed[1:] + tr.speed[:-1]) / 2 * dt
+    dth = np.linalg.norm(tr.omega[1:] + tr.omega[:-1], axis=1) / 2 * dt
+    return np.concatenate([[0], np.cumsum(ds)]), np.concatenate([[0], np.cumsum(dth)])
+
+
+def test_rigid_rotates_first_travels_then_rotates_back(rigid):
+    """Paper VII-A: rotate (almost) on the spot, travel, rotate back at the goal.
+
+    A path that rotated while travelling (e.g. the straight-line start: slerp and linear
+    motion) turns 2% of its total angle over 2% of its length; ours turns far more
+    before it has moved 2% of the way, and after the last 2%.
+    """
+    s, th = _rotation_vs_distance(rigid)
+    L, TH = s[-1], th[-1]
+    first = th[np.searchsorted(s, 0.02 * L)] / TH
+    last = 1 - th[np.searchsorted(s, 0.98 * L)] / TH
+    assert first > 0.1 and last > 0.1, (first, last)
+    # and the speed vanishes at both ends: the robot starts and stops by rotating
+    assert abs(rigid.trajectory.speed[0]) < 1.0 and abs(rigid.trajectory.speed[-1]) < 1.0
+
+
+def test_rigid_collocation_data_consistent(rigid):
+    c = rigid.collocation
+    n, m = c.clearance.shape
+    assert c.closest_points.shape == (n, m, 3) and c.multipliers.shape == (n, m)
+    assert np.all(c.clearance >= 1.0 + c.margins - 1e-6)
+    assert np.all(c.multipliers >= 0.0)
+    # at the nodes where the safety constraint is active, the two normals are opposite
+    # (paper, Prop. 4: the multiplier is positive)
+    act = c.clearance < 1.0 + c.margins + 1e-5
+    assert np.any(act)
+    cos = np.sum(c.normals_robot * c.normals_obstacle, axis=-1) / (
+        np.linalg.norm(c.normals_robot, axis=-1) * np.linalg.norm(c.normals_obstacle, axis=-1)
+    )
+    assert np.all(cos[act] < -0.999)
+
+
+def test_result_json_and_atomic_save(rigid, tmp_path):
+    d = rigid.to_json_dict()
+    text = json.dumps(d, allow_nan=False)
+    back = json.loads(text)
+    for key in (
+        "status",
+        "cost",
+        "final_time",
+        "iterations",
+        "kkt_residual",
+        "max_violation",
+        "solve_seconds",
+        "compile_seconds",
+        "dense_min_clearance",
+        "shape_models",
+        "path_length",
+        "message",
+        "scenario",
+        "formulation",
+    ):
+        assert key in back
+    assert back["scenario"] == "paper-rigid"
+    files = rigid.save(tmp_path)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["result.json", "trajectory.npz"], names  # no temporary leftovers
+    assert sorted(f.name for f in files) == names
+    z = np.load(tmp_path / "trajectory.npz", allow_pickle=False)
+    for k in ("t", "position", "quaternion", "curvature", "speed", "omega"):
+        assert z[k].shape[0] == rigid.trajectory.t.size
+    h = rigid.history[0]
+    for k in ("iter", "stage_p", "objective", "inf_pr", "inf_du", "step", "alpha", "qp_status"):
+        assert k in h
+    assert {row["stage_p"] for row in rigid.history} >= {4.0, 20.0}
+
+
+# ----------------------------------------------------------------------------- bendable
+@pytest.mark.slow  # the bendable plan: ~4 min on 2 cores (bent-robot compile)
+def test_bendable_solves_from_the_straight_line(bendable):
+    r = bendable
+    assert r.status == "solved", r.message
+    assert r.kkt_residual <= r.scenario.planner.tolerance
+    assert r.dense_min_clearance >= 1.0
+    # the curvature bound actually used is stated (DESIGN.md item 7)
+    assert any("DESIGN.md item 7" in n for n in r.notes)
+    k = r.trajectory.curvature
+    assert k[0] == pytest.approx(0.5) and k[-1] == pytest.approx(-0.5)
+    assert np.max(np.abs(k)) < math.pi / (5.0 * 3.0 ** (1 / 9))  # valid bend everywhere
+
+
+@pytest.mark.slow  # the bendable plan: ~4 min on 2 cores (bent-robot compile)
+def test_bendable_real_bent_box_does_not_collide(bendable):
+    dist, sagitta = _real_distances(bendable, step=2)
+    # the mesh's convex faces lie up to `sagitta` inside the real surface
+    assert dist.min() > sagitta, (dist.min(), sagitta)
+
+
+@pytest.mark.slow  # the bendable plan: ~4 min on 2 cores (bent-robot compile)
+def test_bendable_flattens_along_the_way_then_bends_to_the_goal(bendable):
+    """Paper VII-B: |kappa| is driven near 0 along the way, then to -0.5 at the end.
+
+    Measured along the path length: over its middle 60% the median |kappa| is small
+    (the straight-line start, kappa linear from 0.5 to -0.5, has 0.25 there), and the
+    final bend happens in the last part of the path.
+    """
+    s, _ = _rotation_vs_distance(bendable)
+    k = bendable.trajectory.curvature
+    L = s[-1]
+    mid = (s > 0.2 * L) & (s < 0.8 * L)
+    assert np.median(np.abs(k[mid])) < 0.05, np.median(np.abs(k[mid]))
+    assert np.max(k[s < 0.8 * L]) > -0.25  # not yet bent to -0.5 before the last fifth
+    tr = bendable.trajectory
+    assert np.all(np.abs(tr.speed) <= 30.0 * (1 + 1e-9))
+    assert np.all(np.abs(tr.omega) <= math.pi / 2 * (1 + 1e-9))
