@@ -14,7 +14,8 @@ Gradients use forward mode (``jax.jvp`` along the three axes, the rows of
 ``jax.jacfwd``): reverse mode of ``clearance`` is a known open issue of the
 collision layer.
 
-Documented NaN behaviour under ``jit`` (measured by the last test): see there.
+Non-finite input: eager calls raise ``ValueError``; under ``jit`` the pair gets a
+NaN value and ``converged = False`` (the last tests).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import importlib.util
 import pathlib
 import subprocess
 import sys
+import types
 
 import jax
 import jax.numpy as jnp
@@ -154,42 +156,67 @@ def test_fuzz_forward_gradient_finite_and_matches_finite_differences(sampled):
     assert (np.abs(jac[ok]).max(1) > 1e-6).all()
 
 
-def _chunk_compare(sampled):
-    _, (robot, rp, obstacle, op), c = sampled  # c: one chunk (chunk_size=UNCHUNKED)
-    chunked = lpjax.clearance(robot, rp, obstacle, op, chunk_size=128)  # 12 chunks, padded
-    return c, chunked
+FIELDS = ("value", "point", "multiplier", "converged", "iterations")
+
+
+def _assert_bit_identical(got, ref, idx=None, what=""):
+    """Every field of ``got`` equals ``ref`` (restricted to ``idx``) bit for bit."""
+    for name in FIELDS:
+        a = np.asarray(getattr(ref, name))
+        a = a if idx is None else a[idx]
+        b = np.asarray(getattr(got, name))
+        assert a.dtype == b.dtype and a.shape == b.shape, (what, name)
+        same = a.view(np.uint8).reshape(a.shape[0], -1) == b.view(np.uint8).reshape(b.shape[0], -1)
+        bad = np.where(~same.all(1))[0]
+        assert bad.size == 0, f"{what} {name}: {bad.size} pairs differ, e.g. {bad[:5]}"
+
+
+def _subset(sampled, idx):
+    s, _, _ = sampled
+    t = {k: (v[idx] if isinstance(v, np.ndarray) else v) for k, v in s.items()}
+    rp, op = Pose(t["r_pos"], t["r_q"]), Pose(t["o_pos"], t["o_q"])
+    return fuzz.make_robot(t), rp, fuzz.make_obstacle(t), op
 
 
 @pytest.fixture(scope="module")
 def chunk_pair(sampled):
-    if sampled[0]["robot_kind"] != "Cuboid":
-        pytest.skip("chunking is robot-independent (lax.map over vmap); one compile suffices")
-    return _chunk_compare(sampled)
+    _, (robot, rp, obstacle, op), c = sampled  # c: chunk_size=UNCHUNKED
+    chunked = lpjax.clearance(robot, rp, obstacle, op, chunk_size=128)  # other padding
+    return c, chunked
 
 
 def test_chunked_equals_unchunked_where_converged(chunk_pair):
     c, chunked = chunk_pair
-    np.testing.assert_array_equal(np.asarray(chunked.converged), np.asarray(c.converged))
     conv = np.asarray(c.converged)
     assert conv.mean() > 0.8
-    # Same per-pair maths; last-bit freedom of vectorisation. ``iterations`` (the step at
-    # which the residual first fell below tolerance) is not compared: rounding at that
-    # threshold moves it on ~0.5% of pairs (reported to the collision layer).
-    for name in ("value", "point", "multiplier"):
-        a, b = np.asarray(getattr(c, name))[conv], np.asarray(getattr(chunked, name))[conv]
-        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12, err_msg=name)
+    _assert_bit_identical(chunked, c, what="chunk_size=128 vs unchunked")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="collision-layer bug: on non-converged pairs the returned value depends on the "
-    "batch size / chunk (n = 1 vs n >= 2 vectorisation), e.g. 1.7217e-4 vs 1.5637e-4",
-)
 def test_chunked_equals_unchunked_all_pairs(chunk_pair):
+    """Bit-identical on every pair, the non-converged ones included (where a last-bit
+    difference of the vectorised code would grow to ~1e-4), ``iterations`` too."""
     c, chunked = chunk_pair
-    np.testing.assert_allclose(
-        np.asarray(chunked.value), np.asarray(c.value), rtol=1e-12, atol=1e-12
-    )
+    assert (~np.asarray(c.converged)).sum() >= 10  # the pairs this test is about
+    _assert_bit_identical(chunked, c, what="chunk_size=128 vs unchunked")
+
+
+def test_result_independent_of_batch_size_and_position(sampled):
+    """The non-converged pairs (and a few converged ones) evaluated alone (n = 1) and
+    as a small batch in reverse order give the bits of the full batch."""
+    _, _, c = sampled
+    conv = np.asarray(c.converged)
+    idx = np.concatenate([np.where(~conv)[0], np.where(conv)[0][:5]])[::-1]
+    sub = lpjax.clearance(*_subset(sampled, idx))
+    _assert_bit_identical(sub, c, idx, what=f"sub-batch of {idx.size}")
+    for i in [*np.where(~conv)[0][:3], np.where(conv)[0][0]]:
+        one = lpjax.clearance(*_subset(sampled, np.array([i])))
+        _assert_bit_identical(one, c, np.array([i]), what=f"pair {i} alone")
+        # Unbatched (scalar batch shape) too.
+        robot, rp, obstacle, op = _subset(sampled, i)
+        alone = lpjax.clearance(robot, rp, obstacle, op)
+        assert alone.value.shape == ()
+        assert np.asarray(alone.value).tobytes() == np.asarray(c.value)[i].tobytes()
+        assert int(alone.iterations) == int(np.asarray(c.iterations)[i])
 
 
 def _digest(c) -> str:
@@ -309,23 +336,45 @@ def _jitted_clearance(pos):
     return lpjax.clearance(ROBOT, Pose(pos), OBST, Pose(jnp.array([3.0, 0.0, 0.0])))
 
 
-def test_jitted_nan_pose_is_never_reported_safe():
-    """Under jit the eager checks cannot run (tracers). Measured behaviour (documented
-    here): a NaN robot position gives ``value = 0.0`` with ``converged = True``, i.e.
-    "deep contact", which is conservative (never "safe", value > 1) but not flagged."""
+def test_jitted_nan_pose_propagates_or_flags():
+    """Under jit the eager checks cannot run (tracers): a non-finite pose gives a NaN
+    value, point and multiplier and ``converged = False``, never a finite value."""
     good = _jitted_clearance(jnp.zeros(3))
     assert float(good.value) > 1.0 and bool(good.converged)  # 3 - 1 - 0.5 apart
-    for bad_pos in ([np.nan, 0.0, 0.0], [0.0, np.inf, 0.0], [np.nan] * 3):
+    for bad_pos in ([np.nan, 0.0, 0.0], [0.0, np.inf, 0.0], [-np.inf] * 3, [np.nan] * 3):
         bad = _jitted_clearance(jnp.array(bad_pos))
-        value = float(bad.value)
-        assert not (np.isfinite(value) and value > 1.0), (bad_pos, value)
+        assert np.isnan(float(bad.value)), (bad_pos, float(bad.value))
+        assert not bool(bad.converged), bad_pos
+        assert np.isnan(np.asarray(bad.point)).all() and np.isnan(float(bad.multiplier))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="collision-layer bug: a NaN pose under jit returns value 0.0 with converged=True "
-    "(finite and flagged converged); issue 6 asks for a non-finite value or converged=False",
-)
-def test_jitted_nan_pose_propagates_or_flags():
-    bad = _jitted_clearance(jnp.array([np.nan, 0.0, 0.0]))
-    assert not (np.isfinite(float(bad.value)) and bool(bad.converged))
+@jax.jit
+def _jitted_batch(pos, quat, obstacle_p):
+    obstacle = build(Cuboid, half_lengths=jnp.array([0.4, 0.6, 0.5]), p=obstacle_p)
+    return lpjax.clearance(ROBOT, Pose(pos, quat), obstacle, Pose(jnp.array([0.5, 0.0, 0.0])))
+
+
+def test_jitted_non_finite_entries_flag_only_their_pairs():
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(-3.0, 3.0, size=(40, 3))
+    q = rng.normal(size=(40, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    p_o = np.full(40, 6.0)
+    ref = _jitted_batch(pos, q, p_o)
+    assert np.isfinite(np.asarray(ref.value)).all()
+    pos_b, q_b, p_b = pos.copy(), q.copy(), p_o.copy()
+    pos_b[3, 1] = np.nan
+    q_b[17, 0] = np.inf
+    p_b[29] = np.nan  # a shape parameter
+    bad = _jitted_batch(pos_b, q_b, p_b)
+    flagged = np.zeros(40, bool)
+    flagged[[3, 17, 29]] = True
+    value = np.asarray(bad.value)
+    assert np.isnan(value[flagged]).all() and not np.asarray(bad.converged)[flagged].any()
+    # The other pairs are untouched, bit for bit (same compiled function).
+    _assert_bit_identical(
+        types.SimpleNamespace(**{f: np.asarray(getattr(bad, f))[~flagged] for f in FIELDS}),
+        ref,
+        np.where(~flagged)[0],
+        what="finite pairs next to non-finite ones",
+    )

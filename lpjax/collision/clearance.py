@@ -33,10 +33,15 @@ input.
 
 Algorithm (see :mod:`lpjax.collision._solver`): seed from the exact box (p = inf)
 growth distance, found among 30 candidate contact normals; then a fixed number
-of Newton iterations (default 10 regular, 14 bent) on the 8-equation contact
+of Newton iterations (default 10 regular, 20 bent) on the 8-equation contact
 system in a C^1 point/normal chart of both Lp surfaces; no p-continuation is
-needed (p = 2..1000). A bent robot is cut into ``pieces`` (default 4) straight
-boxes for seeding and its best ``starts`` (default 3) seeds are all solved.
+needed (p = 2..1000). A bent robot (not convex, Remark 5) is solved from
+several starts at once: the best ``starts`` (default 10) of its ``pieces``
+(default 8) straight boxes' box-dual candidates, the 8 best points of a fixed
+surface grid and the surface point below the obstacle centre; the lowest value
+wins. On random poses this finds the global minimum on about 99 % of bent
+pairs (all regular ones); the others get a local minimum, an achieved value
+(never below the true minimum), within 0.1 of it in the tests.
 
 Gradients: ``jax.custom_jvp``. The value's tangent is the envelope theorem
 ``d value = d_theta [N_o(w(v*)) + lambda* (F(v*) - 1)]`` (implicit
@@ -48,8 +53,29 @@ every shape parameter (half-lengths, curvature, p).
 
 Batching: every leaf (poses, shape parameters) may carry leading batch axes;
 they are broadcast against each other explicitly (mismatch -> ``ValueError``).
-The pairs are processed ``chunk_size`` at a time (``lax.map`` over chunks,
-``vmap`` inside), so memory is bounded by the chunk, not the batch.
+The pairs are padded (with copies of the first pair, dropped afterwards) to
+at least two whole tiles of :data:`TILE` pairs and processed one tile at a
+time (``lax.map`` over tiles, ``vmap`` inside), so memory is bounded by the
+tile, not the batch.
+
+Reproducibility: every result is bit-identical whatever the batch size and
+``chunk_size`` (a pair alone, in any batch, in any position), converged or
+not, ``iterations`` included. XLA's fusion decisions depend on the array
+widths and on whether the kernel sits in a loop body, and another fusion can
+round differently (measured: last-bit differences between vmap widths 64, 128
+and 2048, and between a loop body and top level), which a non-converged Newton
+solve amplifies to ~1e-4 (and which moves ``iterations``, the step where the
+residual crosses the tolerance, on ~0.5 % of pairs). So the kernel is only ever
+compiled for one width (the tile) inside a loop of at least two trips (XLA
+inlines a one-trip loop); ``chunk_size`` only sets the padding of large
+batches (compilation buckets). Results under a user's own ``jit``/``vmap`` of
+:func:`clearance` are compiled in another context and may differ in the last
+bits. Same process or a fresh one, same machine: same bits.
+
+Non-finite input: eager calls raise ``ValueError``. Under ``jax.jit`` (where
+the values are tracers and cannot be checked) a pair with any non-finite pose
+or shape entry gets ``value``, ``point`` and ``multiplier`` NaN and
+``converged = False``, never a finite value.
 """
 
 from __future__ import annotations
@@ -70,13 +96,17 @@ from . import _solver as S
 
 Array = jax.Array
 
-#: Pairs per chunk (``lax.map`` over chunks, ``vmap`` inside). About 1.5 kB of
-#: live intermediates per pair, so a chunk of 1024 stays near 1.5 MB (in cache;
-#: measured faster than 4096 on this 2-core machine).
+#: Pairs per chunk: batches above it are padded to whole chunks (compilation
+#: buckets, :func:`_num_tiles`). It changes no result and no memory bound.
 DEFAULT_CHUNK_SIZE = 1024
-DEFAULT_ITERATIONS = {"regular": 10, "bent": 24}
+#: Pairs per tile, the one width the kernel is ever compiled for (``lax.map`` over
+#: tiles, ``vmap`` inside), per robot kind: results do not depend on the batch size
+#: or ``chunk_size`` (module docstring, Batching). Live intermediates are bounded by
+#: the tile (about 1.5 kB per pair regular; a bent pair solves 19 starts).
+TILE = {"regular": 64, "bent": 16}
+DEFAULT_ITERATIONS = {"regular": 10, "bent": 20}
 DEFAULT_PIECES = 8
-DEFAULT_STARTS = 6
+DEFAULT_STARTS = 10
 
 
 @pytree_dataclass
@@ -90,7 +120,7 @@ class Clearance:
         multiplier: lambda of ``n + lambda grad F(point) = 0``, (...); > 0 at a
             surface minimum (the sign condition), 0 in the containment cases.
         converged: the Newton residual fell below tolerance (or the obstacle
-            centre is inside the robot), (...) bool.
+            centre is inside the robot), (...) bool; False for non-finite input.
         iterations: Newton iterations until the residual fell below tolerance,
             (...) int32 (the kernel always runs the fixed count).
     """
@@ -222,6 +252,16 @@ def _primal(th, bent, iters, pieces, starts):
     mult = jnp.where(inside | use_centre, 0.0, lam)
     conv = inside | (sol["converged"] & ~use_centre)
     count = jnp.where(inside, 0, sol["count"])
+    # Non-finite input (reachable only under jit, where the eager checks cannot run):
+    # the kernels' guards would turn it into a finite value (N_o(NaN) = 0, "inside").
+    # Report NaN, not converged, instead.
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in th]))
+    nan = jnp.nan
+    value = jnp.where(finite, value, nan)
+    point = jnp.where(finite, point, nan)
+    mult = jnp.where(finite, mult, nan)
+    conv = conv & finite
+    count = jnp.where(finite, count, iters)
     masks = (inside, use_centre)
     return (value, point, mult, conv.astype(jnp.float64), count.astype(jnp.float64)), masks
 
@@ -238,27 +278,41 @@ def _pair_fn(bent: bool, iters: int, pieces: int, starts: int):
         (th,), (dth,) = primals, tangents
         out, (inside, use_centre) = _primal(th, bent, iters, pieces, starts)
         value, point, mult, conv, count = out
-        th = jax.tree_util.tree_map(jax.lax.stop_gradient, th)
+        # Every derivative below is a primal array (jax.grad / jax.jacrev) contracted
+        # with the tangents afterwards, so the linear part of this rule is plain
+        # products: it transposes for reverse mode whatever the kernels contain
+        # (lax.cond, stop_gradient).
         v = jnp.where(inside | use_centre, jnp.zeros(3), point)
         lam = mult
+
+        def contract(jac, out_ndim):
+            parts = [
+                jnp.tensordot(j, t, axes=t.ndim) if out_ndim else jnp.sum(j * t)
+                for j, t in zip(jac, dth, strict=True)
+            ]
+            return sum(parts[1:], parts[0])
+
         # Surface case: envelope theorem for the value, IFT for (v, lambda).
-        _, dval_s = jax.jvp(lambda t: _lagrangian(v, lam, t, bent), (th,), (dth,))
+        g_lag = jax.grad(lambda t: _lagrangian(v, lam, t, bent))(th)
+        dval_s = contract(g_lag, 0)
         z = jnp.concatenate([v, lam[None]])
         jz = jax.jacfwd(lambda zz: _kkt(zz, th, bent))(z)
         # Masks come from primal values only (a tangent-dependent predicate would
         # not transpose): a non-finite KKT matrix gives zero point/multiplier tangents.
         ok = jnp.all(jnp.isfinite(jz))
         jz = jnp.where(ok, jz, jnp.eye(4))
-        _, gth = jax.jvp(lambda t: _kkt(z, t, bent), (th,), (dth,))
+        j_th = jax.jacrev(lambda t: _kkt(z, t, bent))(th)
+        gth = contract(j_th, 1)
         dz = jnp.where(ok, S.solve_matrix(jz, -gth), 0.0)
         # Guard case (robot centre) and containment case (obstacle centre).
-        _, dval_c = jax.jvp(lambda t: K.lp_value(_frame(t)[1], t[5], t[6]), (th,), (dth,))
+        g_c = jax.grad(lambda t: K.lp_value(_frame(t)[1], t[5], t[6]))(th)
+        dval_c = contract(g_c, 0)
 
         def centre(t):
             a, b = _frame(t)
             return -K.tv(a, b)
 
-        _, dco = jax.jvp(centre, (th,), (dth,))
+        dco = contract(jax.jacrev(centre)(th), 1)
         dvalue = jnp.where(inside, 0.0, jnp.where(use_centre, dval_c, dval_s))
         dpoint = jnp.where(inside, dco, jnp.where(use_centre, jnp.zeros(3), dz[:3]))
         dmult = jnp.where(inside | use_centre, 0.0, dz[3])
@@ -268,29 +322,33 @@ def _pair_fn(bent: bool, iters: int, pieces: int, starts: int):
     return pair
 
 
-@functools.partial(jax.jit, static_argnames=("bent", "iters", "pieces", "starts", "chunk"))
-def _clearance_flat(leaves, *, bent, iters, pieces, starts, chunk):
+@functools.partial(jax.jit, static_argnames=("bent", "iters", "pieces", "starts"))
+def _clearance_flat(leaves, *, bent, iters, pieces, starts):
+    """The pairs of ``leaves`` (m * tile of them, m >= 2), ``lax.map`` over tiles."""
     pair = _pair_fn(bent, iters, pieces, starts)
-    vpair = jax.vmap(pair)
+    tile = TILE["bent" if bent else "regular"]
     n = leaves[0].shape[0]
-    if n <= chunk:
-        return vpair(tuple(leaves))
-    return _chunked(vpair, tuple(leaves), chunk)
+    m = n // tile
+    assert m >= 2 and m * tile == n, (n, tile)
+    tiles = tuple(x.reshape((m, tile) + x.shape[1:]) for x in leaves)
+    outs = jax.lax.map(jax.vmap(pair), tiles)
+    return tuple(o.reshape((n,) + o.shape[2:]) for o in outs)
 
 
-def _chunked(vpair, leaves, chunk):
-    """lax.map over chunks of ``chunk`` pairs (padded with copies of the first pair)."""
-    n = leaves[0].shape[0]
-    m = -(-n // chunk)
-    pad = m * chunk - n
+def _num_tiles(n: int, chunk: int, tile: int) -> int:
+    """Tiles the batch is padded to: at least 2, a power of two up to one chunk, whole
+    chunks beyond (a chunk is ``chunk`` pairs rounded up to whole tiles).
 
-    def prep(x):
-        if pad:
-            x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])])
-        return x.reshape((m, chunk) + x.shape[1:])
-
-    outs = jax.lax.map(vpair, tuple(prep(x) for x in leaves))
-    return tuple(o.reshape((m * chunk,) + o.shape[2:])[:n] for o in outs)
+    At least 2 so that XLA never inlines the loop (it does for a trip count of 1, and
+    the inlined kernel is compiled, hence rounded, differently). The buckets bound the
+    number of distinct shapes, hence of compilations, over calls with varying batch
+    sizes.
+    """
+    need = -(-n // tile)
+    per_chunk = max(1, -(-chunk // tile))
+    if need > per_chunk:
+        return max(2, -(-need // per_chunk) * per_chunk)
+    return max(2, min(per_chunk, 1 << (need - 1).bit_length()))
 
 
 def clearance(
@@ -319,18 +377,24 @@ def clearance(
         obstacle: :class:`~lpjax.Cuboid` (p >= 2), own p and half-lengths; its
             leaves may carry batch axes (``half_lengths`` (..., 3), ``p`` (...)).
         obstacle_pose: :class:`~lpjax.Pose`.
-        chunk_size: pairs per chunk (default :data:`DEFAULT_CHUNK_SIZE`); memory
-            is bounded by the chunk.
-        iterations: Newton iterations (default 10 regular, 14 bent).
-        pieces: bent robots only: straight boxes used for seeding (default 4).
-        starts: bent robots only: seeds solved per pair (default 3).
+        chunk_size: batches of more than this many pairs are padded to whole
+            chunks of it (rounded up to whole tiles; default
+            :data:`DEFAULT_CHUNK_SIZE`), smaller ones to a power of two of tiles:
+            this bounds the number of compiled shapes. It changes no result; memory
+            is bounded by the tile (:data:`TILE`).
+        iterations: Newton iterations (default 10 regular, 20 bent).
+        pieces: bent robots only: straight boxes used for seeding (default 8).
+        starts: bent robots only: box-dual seeds solved per pair (default 10;
+            8 grid seeds and 1 centre seed are added).
 
     Returns:
         :class:`Clearance` with the broadcast batch shape of all arguments.
 
     Raises:
         ValueError: unsupported shape types, p < 2, non-finite poses or shape
-            parameters, or batch shapes that do not broadcast (naming them).
+            parameters (eager calls; under ``jit`` such a pair gets a NaN value
+            and ``converged = False``), or batch shapes that do not broadcast
+            (naming them).
     """
     _check_inputs(robot, robot_pose, obstacle, obstacle_pose)
     bent = isinstance(robot, BentCuboid)
@@ -351,14 +415,18 @@ def clearance(
     n = int(np.prod(batch)) if batch else 1
     core = [x.shape[len(batch) :] for x in leaves]
     flat = [x.reshape((n,) + c) for x, c in zip(leaves, core, strict=True)]
+    tile = TILE["bent" if bent else "regular"]
+    pad = _num_tiles(n, chunk, tile) * tile - n
+    # Padding repeats the first pair; its results are dropped below.
+    flat = [jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) for x in flat]
     value, point, mult, conv, count = _clearance_flat(
         tuple(flat),
         bent=bent,
         iters=int(iters),
         pieces=pieces if bent else 1,
         starts=starts if bent else 1,
-        chunk=chunk,
     )
+    value, point, mult, conv, count = (x[:n] for x in (value, point, mult, conv, count))
     return build(
         Clearance,
         value=value.reshape(batch),
