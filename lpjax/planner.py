@@ -81,6 +81,10 @@ __all__ = [
 #: Largest ratio between consecutive exponents of the continuation (DESIGN.md item 9).
 MAX_P_RATIO = 1.5
 
+#: Clearance configurations already compiled in this process (see
+#: :meth:`Planner._timed_clearance`).
+_CLEARANCE_COMPILED: set[tuple[Any, ...]] = set()
+
 #: Newton iterations of the clearance solver's second try on unconverged samples.
 RETRY_ITERATIONS = 40
 
@@ -169,8 +173,8 @@ class PlanResult:
         kkt_residual: KKT error of the last solve (max of scaled residuals).
         max_violation: constraint violation of the last solve.
         solve_seconds: wall time of the whole plan except compilation.
-        compile_seconds: time spent compiling (NLP derivatives, penalty phase,
-            clearance).
+        compile_seconds: time spent compiling (NLP derivatives, penalty phase, and the
+            first call of each clearance configuration in this process).
         dense_min_clearance: smallest clearance over the dense samples (> 1: safe for
             the Lp models used).
         shape_models: ``{name: description}`` of every body model, with the p used.
@@ -412,12 +416,15 @@ class Planner:
         self,
         guess: SplineGuess | None = None,
         penalty: PenaltyOptions | None = None,
+        deadline: float = math.inf,
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Penalty phase + closest points: the NLP's starting point ``x0``.
 
         Args:
             guess: a start (default: the straight line and the detour candidates).
             penalty: :class:`PenaltyOptions` (default from ``planner.penalty_steps``).
+            deadline: ``time.perf_counter()`` value after which the penalty phase
+                stops early (``info["stopped_early"]``).
         """
         tr = self.transcription
         p0 = self.schedule[0]
@@ -425,13 +432,11 @@ class Planner:
             penalty = PenaltyOptions(steps=int(self.scenario.planner.penalty_steps))
         cands = detour_candidates(tr, p0) if guess is None else [guess]
         if penalty.steps > 0:
-            best, info = penalty_phase(tr, cands, p0, penalty)
+            best, info = penalty_phase(tr, cands, p0, penalty, deadline=deadline)
         else:
             best, info = cands[0], {"candidates": len(cands), "best": 0}
         self.compile_seconds += info.get("compile_seconds", 0.0)
-        t0 = time.perf_counter()
         cl = self.clearance_at(best, self.dense_tau(), p0)
-        self.clearance_seconds += time.perf_counter() - t0
         nodes = self.node_index()
         info["min_node_clearance"] = float(np.min(cl["value"][nodes]))
         info["min_dense_clearance"] = float(np.min(cl["value"]))
@@ -512,15 +517,32 @@ class Planner:
         (degenerate flat-on-flat contacts need more) are solved again with
         ``RETRY_ITERATIONS``; ``converged`` reports the final state.
         """
-        out = self._clearance_at(guess, tau, p, iterations)
+        out = self._timed_clearance(guess, tau, p, iterations)
         if iterations is None and not np.all(out["converged"]):
-            again = self._clearance_at(guess, tau, p, RETRY_ITERATIONS)
+            again = self._timed_clearance(guess, tau, p, RETRY_ITERATIONS)
             for key in ("value", "converged", "point", "multiplier"):
                 out[key] = np.where(
                     out["converged"].reshape(out["converged"].shape + (1,) * (out[key].ndim - 2)),
                     out[key],
                     again[key],
                 )
+        return out
+
+    def _timed_clearance(
+        self, guess: SplineGuess, tau: np.ndarray, p: float, iterations: int | None
+    ) -> dict[str, Any]:
+        """:meth:`_clearance_at`; the first call of a configuration counts as compile
+        time (it traces and compiles the clearance solver: tens of seconds; the run
+        itself is well under a second)."""
+        key = (self.transcription.bendable, iterations, -(-np.asarray(tau).size // 128))
+        t0 = time.perf_counter()
+        out = self._clearance_at(guess, tau, p, iterations)
+        dt = time.perf_counter() - t0
+        if key in _CLEARANCE_COMPILED:
+            self.clearance_seconds += dt
+        else:
+            _CLEARANCE_COMPILED.add(key)
+            self.compile_seconds += dt
         return out
 
     def _clearance_at(
@@ -768,7 +790,13 @@ def plan(
         p: final Lp exponent of every non-exact shape (default: the scenario's).
         collocation: number of collocation nodes (default ``planner.collocation``).
         verbose: print the stages and the solver's iteration table live.
-        time_limit: wall-clock budget in seconds (default ``planner.time_limit``).
+        time_limit: wall-clock budget in seconds (default ``planner.time_limit``). It
+            bounds the penalty phase (checked every ``initial.BLOCK`` Adam steps), every
+            NLP stage (checked every iteration, in the line search and inside OSQP)
+            and the refinements; a run that hits it ends with status ``time_limit``
+            and its last iterate, labelled as such. Not interruptible, so not bounded:
+            JAX compilations (``compile_seconds``; cached after the first call) and
+            the result assembly after the limit (one dense clearance evaluation).
         initial_guess: spline control points (:class:`SplineGuess`) or a previous
             :class:`PlanResult` to start from instead of the automatic detours (the
             penalty phase still runs on it).
@@ -809,7 +837,7 @@ def plan(
             f"initial_guess: expected {tr.n_ctrl} control points, got {guess.position.shape[0]}"
         )
     t0 = time.perf_counter()
-    x, pinfo = pl_.initial_point(guess, penalty)
+    x, pinfo = pl_.initial_point(guess, penalty, deadline=t_start + budget)
     log(
         f"  initial guess: {pinfo.get('candidates')} candidates, best #{pinfo.get('best')}, "
         f"min clearance {pinfo.get('min_node_clearance', float('nan')):.4f} (nodes), "
@@ -875,6 +903,7 @@ def plan(
                 unsafe_msg = (
                     f"dense check failed after {k} refinements: min clearance {dense_min:.6f}"
                     f"{'' if np.all(conv) else ', some clearance solves did not converge'}"
+                    f"{'' if remaining() > 0 else f' (time limit of {budget:g} s reached)'}"
                 )
                 break
             x, margin, inserted, y = pl_.refine(x, margin, dense_tau, val, conv, y)
@@ -897,7 +926,6 @@ def plan(
                 verbose=verbose,
                 time_limit=remaining(),
             )
-            compile_s = pl_.compile_seconds
             history += _history_rows(r, stage_k, p_last, iters, t_hist)
             iters += r.iterations
             t_hist += r.solve_seconds
@@ -945,6 +973,7 @@ def plan(
             f"(min clearance {dense_min:.6f} over {dense_tau.size} samples)."
         )
     total = time.perf_counter() - t_start
+    compile_s = pl_.compile_seconds
     log(
         f"lpjax.plan: {status}: cost {res.f:.6f}, path length {costs['length']:.6f}, "
         f"T_f {tf:.4f}, {iters} iterations, dense min clearance {dense_min:.6f}, "

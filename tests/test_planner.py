@@ -9,8 +9,11 @@ Each scenario is planned once per module (fixtures); the plans take most of this
 file's run time (compilation of the NLP derivatives and of the clearance solver).
 """
 
+import dataclasses
 import json
 import math
+import time
+from pathlib import Path
 
 import coal
 import numpy as np
@@ -282,3 +285,54 @@ def test_bendable_flattens_along_the_way_then_bends_to_the_goal(bendable):
     tr = bendable.trajectory
     assert np.all(np.abs(tr.speed) <= 30.0 * (1 + 1e-9))
     assert np.all(np.abs(tr.omega) <= math.pi / 2 * (1 + 1e-9))
+
+
+# ----------------------------------------------------------------------------- honest failure
+def _with_planner(scenario, **kw):
+    return dataclasses.replace(scenario, planner=dataclasses.replace(scenario.planner, **kw))
+
+
+@pytest.mark.slow  # a second full planner set-up (~1-3 min of compilation on 2 cores)
+def test_iteration_budget_too_small_is_max_iterations_with_the_best_iterate():
+    r = plan(_with_planner(load_scenario("paper-rigid"), max_iterations=3), verbose=False)
+    assert r.status == "max_iterations", r.message
+    assert "best iterate" in r.message
+    assert r.iterations <= 3 and r.kkt_residual > r.scenario.planner.tolerance
+    assert r.stages[-1]["status"] == "max_iterations" and len(r.stages) == 1
+    # the iterate is returned, complete, and can be saved for inspection
+    assert r.trajectory.t.size > 0 and np.all(np.isfinite(r.trajectory.position))
+
+
+def test_wall_clock_limit_is_honoured():
+    """Everything but compilation is bounded by the limit (penalty phase included)."""
+    limit = 2.0
+    t0 = time.perf_counter()
+    r = plan(load_scenario("paper-rigid"), verbose=False, time_limit=limit)
+    wall = time.perf_counter() - t0
+    assert r.status == "time_limit", (r.status, r.message)
+    # result assembly after the limit: one dense clearance evaluation (< 1 s here)
+    assert wall - r.compile_seconds < limit + 3.0, (wall, r.compile_seconds)
+
+
+@pytest.fixture(scope="module")
+def enclosed():
+    return plan(load_scenario(Path(__file__).parent / "data" / "goal-enclosed.toml"), verbose=False)
+
+
+@pytest.mark.slow  # six obstacles: a larger NLP to compile and a long failing solve (~5 min)
+def test_enclosed_goal_is_never_reported_solved(enclosed):
+    r = enclosed
+    assert r.status != "solved" and r.message
+    # and what it returns is not safe: the cage cannot be crossed
+    assert r.dense_min_clearance < 1.0 or r.max_violation > r.scenario.planner.tolerance
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="planner gap: on the enclosed goal the SQP stops with qp_failure (OSQP's elastic "
+    "QP hits its iteration limit at iteration 4) instead of reaching the local "
+    "infeasibility verdict 'infeasible'; measured 2026-12-13",
+)
+def test_enclosed_goal_is_reported_infeasible(enclosed):
+    assert enclosed.status == "infeasible", (enclosed.status, enclosed.message)

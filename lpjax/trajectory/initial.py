@@ -33,6 +33,7 @@ r"""Initial guesses for the planning NLP, without help from the user.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from typing import Any
 
@@ -50,6 +51,10 @@ from .transcription import SplineGuess, Transcription
 
 Array = jax.Array
 
+#: Adam iterations per compiled block of the penalty phase (the deadline is checked
+#: between blocks; ``PenaltyOptions.steps`` is rounded up to a multiple of it).
+BLOCK = 25
+
 __all__ = [
     "PenaltyOptions",
     "closest_points",
@@ -64,7 +69,7 @@ class PenaltyOptions:
     """Settings of the penalty phase (defaults in brackets).
 
     Attributes:
-        steps: Adam iterations [250].
+        steps: Adam iterations [250] (run in blocks of :data:`BLOCK`, rounded up).
         learning_rate: Adam step, relative to the start-goal distance [0.004].
         collision_weight: weight of the squared surface-sample deficits (summed per
             pose, averaged over the poses) [1000].
@@ -186,8 +191,14 @@ def penalty_phase(
     guesses: list[SplineGuess],
     p: float,
     options: PenaltyOptions | None = None,
+    deadline: float = math.inf,
 ) -> tuple[SplineGuess, dict[str, Any]]:
     """Run the penalty phase on every guess (batched) and return the best one.
+
+    Args:
+        deadline: a ``time.perf_counter()`` value; the Adam iterations run in blocks
+            of :data:`BLOCK` and stop after the block during which it passed (``info``
+            then has ``stopped_early=True`` and the number of ``steps`` run).
 
     Returns:
         ``(guess, info)``; ``info`` has the per-candidate objectives, the smallest
@@ -209,11 +220,19 @@ def penalty_phase(
     t0 = time.perf_counter()
     pj = jnp.asarray(float(p))
     if key not in cache:
-        run = _penalty_runner(tr, o, jnp.asarray(xs[0]), n_s, lo, hi)
-        cache[key] = run.lower(Z, pj).compile()
-    run = cache[key]
+        init, block, final = _penalty_runner(tr, o, jnp.asarray(xs[0]), n_s, lo, hi)
+        st0 = init(Z)
+        cache[key] = (init, block.lower(Z, st0, pj).compile(), final.lower(Z, pj).compile())
+    init, block, final = cache[key]
     t1 = time.perf_counter()
-    Zf, J, cmin = run(Z, pj)
+    Zf, st = Z, init(Z)
+    steps = 0
+    while steps < o.steps:
+        Zf, st = block(Zf, st, pj)
+        steps += BLOCK
+        if time.perf_counter() > deadline:
+            break
+    J, cmin = final(Zf, pj)
     J = np.asarray(J)
     J = np.where(np.isfinite(J), J, np.inf)
     best = int(np.argmin(J))
@@ -226,6 +245,8 @@ def penalty_phase(
         "compile_seconds": t1 - t0,
         "seconds": time.perf_counter() - t1,
         "candidates": len(guesses),
+        "steps": steps,
+        "stopped_early": steps < o.steps,
     }
     return tr.guess_from_x(x), info
 
@@ -258,7 +279,7 @@ def _penalty_runner(
         return cost + w_lat * jnp.mean(lat**2) + w_q * jnp.mean(qq**2) + w_c * pen, jnp.min(c)
 
     @jax.jit
-    def run(Z: Array, p: Array) -> tuple[Array, Array, Array]:
+    def block(Z: Array, st: Any, p: Array) -> tuple[Array, Any]:
         vg = jax.vmap(jax.value_and_grad(lambda z: objective(z, p)[0]))
 
         def body(carry: Any, _: Any) -> Any:
@@ -268,11 +289,14 @@ def _penalty_runner(
             z = jnp.clip(optax.apply_updates(z, upd), lo_j[None, :], hi_j[None, :])
             return (z, st), None
 
-        (z, _), _ = jax.lax.scan(body, (Z, opt.init(Z)), None, length=o.steps)
-        J, cmin = jax.vmap(lambda zz: objective(zz, p))(z)
-        return z, J, cmin
+        (z, st), _ = jax.lax.scan(body, (Z, st), None, length=BLOCK)
+        return z, st
 
-    return run
+    @jax.jit
+    def final(Z: Array, p: Array) -> tuple[Array, Array]:
+        return jax.vmap(lambda zz: objective(zz, p))(Z)
+
+    return opt.init, block, final
 
 
 def closest_points(
