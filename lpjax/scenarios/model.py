@@ -151,7 +151,7 @@ class PlannerSpec:
     p_schedule: tuple[float, ...] = (4.0, 6.0, 9.0, 13.5, 20.0)
     constraint_form: str = "multiplier"
     dense_samples: int = 10
-    max_iterations: int = 200
+    max_iterations: int = 1000
     time_limit: float = 600.0
     tolerance: float = 1e-6
     safety_margin: float = 0.0

@@ -311,10 +311,11 @@ class Transcription:
             if klo > lo or khi < hi:
                 self.notes.append(
                     f"curvature bound [{lo:g}, {hi:g}] intersected with the valid range of the "
-                    f"bent body ({CURVATURE_VALID_FRACTION:g} x |kappa| < "
-                    f"{kv / CURVATURE_VALID_FRACTION:.4f} at p = {p_lo:g}, half-lengths "
-                    f"{tuple(round(h, 4) for h in hl_eff)}): [{klo:.4f}, {khi:.4f}] "
-                    "(DESIGN.md item 7)"
+                    f"bent body (|kappa| <= {CURVATURE_VALID_FRACTION:g} x "
+                    f"{kv / CURVATURE_VALID_FRACTION:.4f}, the validity limit of the "
+                    f"enclosing body at p = {p_lo:g}, half-lengths "
+                    f"({', '.join(f'{float(h):.4f}' for h in hl_eff)})): "
+                    f"[{klo:.4f}, {khi:.4f}] (DESIGN.md item 7)"
                 )
 
         # obstacles: fixed poses, shapes with traced p
