@@ -82,13 +82,21 @@ def _coal_mesh(verts, tris):
     return m
 
 
+def _coal_shape(spec):
+    """The real obstacle (not its Lp model) as a coal geometry."""
+    hl = [float(h) for h in spec.half_lengths]
+    if spec.kind == "sphere":
+        return coal.Sphere(hl[0])
+    if spec.kind == "ellipsoid":
+        return coal.Ellipsoid(*hl)
+    return coal.Box(*(2 * h for h in hl))
+
+
 def _real_distances(result: PlanResult, step: int = 1):
     """coal distance between the real robot and each real obstacle at the dense samples."""
     sc = result.scenario
     tr = result.trajectory
-    obstacles = [
-        (coal.Box(*map(float, 2 * np.asarray(o.shape.half_lengths))), o.pose) for o in sc.obstacles
-    ]
+    obstacles = [(_coal_shape(o.shape), o.pose) for o in sc.obstacles]
     out = []
     worst_sagitta = 0.0
     for k in range(0, tr.t.size, step):
