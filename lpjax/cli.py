@@ -726,7 +726,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--time-limit",
         type=_positive_float("S", 0.0, 86400.0, lo_open=True),
         metavar="S",
-        help="wall-clock limit for the solve in seconds (default: the file's)",
+        help="wall-clock limit in seconds, compilation excluded (default: the file's)",
     )
     s.add_argument("--quiet", action="store_true", help="do not print the iteration table")
     s.add_argument("--no-animation", action="store_true", help="skip animation.gif (faster)")

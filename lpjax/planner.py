@@ -790,13 +790,15 @@ def plan(
         p: final Lp exponent of every non-exact shape (default: the scenario's).
         collocation: number of collocation nodes (default ``planner.collocation``).
         verbose: print the stages and the solver's iteration table live.
-        time_limit: wall-clock budget in seconds (default ``planner.time_limit``). It
-            bounds the penalty phase (checked every ``initial.BLOCK`` Adam steps), every
-            NLP stage (checked every iteration, in the line search and inside OSQP)
-            and the refinements; a run that hits it ends with status ``time_limit``
-            and its last iterate, labelled as such. Not interruptible, so not bounded:
-            JAX compilations (``compile_seconds``; cached after the first call) and
-            the result assembly after the limit (one dense clearance evaluation).
+        time_limit: wall-clock budget in seconds, compilation excluded (default
+            ``planner.time_limit``). It bounds the penalty phase (checked every
+            ``initial.BLOCK`` Adam steps), every NLP stage (checked every
+            iteration, in the line search and inside OSQP) and the refinements; a
+            run that hits it ends with status ``time_limit`` and its last iterate,
+            labelled as such. JAX compilations are not interruptible and do not count
+            against the budget (``compile_seconds``; cached after the first call); the
+            result assembly after the limit (one dense clearance evaluation) is not
+            bounded either.
         initial_guess: spline control points (:class:`SplineGuess`) or a previous
             :class:`PlanResult` to start from instead of the automatic detours (the
             penalty phase still runs on it).
@@ -819,7 +821,8 @@ def plan(
     budget = float(spec.time_limit if time_limit is None else time_limit)
 
     def remaining() -> float:
-        return budget - (time.perf_counter() - t_start)
+        # compilation is not interruptible and does not count against the budget
+        return budget - (time.perf_counter() - t_start - pl_.compile_seconds)
 
     log = print if verbose else (lambda *a, **k: None)
     log(f"lpjax.plan: {pl_.scenario.name}: {pl_.formulation}")
@@ -837,7 +840,7 @@ def plan(
             f"initial_guess: expected {tr.n_ctrl} control points, got {guess.position.shape[0]}"
         )
     t0 = time.perf_counter()
-    x, pinfo = pl_.initial_point(guess, penalty, deadline=t_start + budget)
+    x, pinfo = pl_.initial_point(guess, penalty, deadline=t_start + budget)  # + its compile
     log(
         f"  initial guess: {pinfo.get('candidates')} candidates, best #{pinfo.get('best')}, "
         f"min clearance {pinfo.get('min_node_clearance', float('nan')):.4f} (nodes), "

@@ -312,8 +312,15 @@ def test_iteration_budget_too_small_is_max_iterations_with_the_best_iterate():
 
 
 def test_wall_clock_limit_is_honoured():
-    """Everything but compilation is bounded by the limit (penalty phase included)."""
+    """Everything but compilation is bounded by the limit (penalty phase included).
+
+    Measured on the second of two runs: the first run in a process also traces the
+    sampling and result-assembly functions, whose first-call compilations are not
+    all counted in ``compile_seconds``.
+    """
     limit = 2.0
+    first = plan(load_scenario("paper-rigid"), verbose=False, time_limit=limit)
+    assert first.status == "time_limit", (first.status, first.message)
     t0 = time.perf_counter()
     r = plan(load_scenario("paper-rigid"), verbose=False, time_limit=limit)
     wall = time.perf_counter() - t0

@@ -196,9 +196,10 @@ def penalty_phase(
     """Run the penalty phase on every guess (batched) and return the best one.
 
     Args:
-        deadline: a ``time.perf_counter()`` value; the Adam iterations run in blocks
-            of :data:`BLOCK` and stop after the block during which it passed (``info``
-            then has ``stopped_early=True`` and the number of ``steps`` run).
+        deadline: a ``time.perf_counter()`` value, postponed by the time spent
+            compiling here; the Adam iterations run in blocks of :data:`BLOCK` and stop
+            after the block during which it passed (``info`` then has
+            ``stopped_early=True`` and the number of ``steps`` run).
 
     Returns:
         ``(guess, info)``; ``info`` has the per-candidate objectives, the smallest
@@ -225,6 +226,7 @@ def penalty_phase(
         cache[key] = (init, block.lower(Z, st0, pj).compile(), final.lower(Z, pj).compile())
     init, block, final = cache[key]
     t1 = time.perf_counter()
+    deadline = deadline + (t1 - t0)  # compilation does not count against the deadline
     Zf, st = Z, init(Z)
     steps = 0
     while steps < o.steps:
