@@ -80,7 +80,7 @@ import numpy as np
 from .. import _config  # noqa: F401  (x64)
 from .. import _validate as V_
 from .._pytree import build, is_concrete, pytree_dataclass
-from ..geometry.shapes import BentCuboid, Cuboid
+from ..geometry.shapes import CORNER_SIGNS, BentCuboid, Cuboid
 from ..se3 import Pose
 from . import _kernels as K
 
@@ -227,21 +227,6 @@ def _common(robot, robot_pose, obstacle, obstacle_pose, v):
     return v, a, b, n_o, n
 
 
-_CORNER_SIGNS = np.array(
-    [
-        [1, 1, 1],
-        [-1, 1, 1],
-        [-1, -1, 1],
-        [1, -1, 1],
-        [1, 1, -1],
-        [-1, 1, -1],
-        [-1, -1, -1],
-        [1, -1, -1],
-    ],
-    dtype=np.float64,
-)
-
-
 def model_corners(robot: BentCuboid) -> Array:
     """The 8 corners of the Lp model: B(3^(-1/p) (+-s1, +-s2, +-s3)), (8, 3).
 
@@ -250,7 +235,7 @@ def model_corners(robot: BentCuboid) -> Array:
     3^(-1/p) sigma), whereas the box corners B(+-sigma) lie outside the body.
     """
     scale = 3.0 ** (-1.0 / robot.p)
-    u = jnp.asarray(_CORNER_SIGNS) * (scale * robot.half_lengths)[None, :]
+    u = jnp.asarray(CORNER_SIGNS) * (scale * robot.half_lengths)[None, :]
     return jax.vmap(lambda q: K.bend(q, robot.curvature))(u)
 
 

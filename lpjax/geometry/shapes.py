@@ -44,8 +44,8 @@ def _face_grid(n: int) -> np.ndarray:
     return np.stack(faces)
 
 
-# Corner sign pattern: top face (z = +sigma_3) counter-clockwise, then the bottom face.
-_CORNER_SIGNS = np.array(
+#: Corner sign pattern: top face (z = +sigma_3) counter-clockwise, then the bottom face.
+CORNER_SIGNS = np.array(
     [
         [1, 1, 1],
         [-1, 1, 1],
@@ -156,7 +156,7 @@ class Cuboid(Shape):
 
     def corners(self) -> Array:
         """The 8 corners of the modelled box, (8, 3) (top four, then bottom four)."""
-        return _CORNER_SIGNS * jnp.broadcast_to(self.half_lengths, (8, 3))
+        return CORNER_SIGNS * jnp.broadcast_to(self.half_lengths, (8, 3))
 
     def bounding_radius(self) -> Array:
         """Radius of a sphere about the origin that contains the body."""
@@ -334,7 +334,7 @@ class BentCuboid(Shape):
         (+-sigma_1, +-sigma_2) of the unbent rectangle (paper, before eqn
         8_constraint_top).
         """
-        return self.bend(_CORNER_SIGNS * jnp.broadcast_to(self.half_lengths, (8, 3)))
+        return self.bend(CORNER_SIGNS * jnp.broadcast_to(self.half_lengths, (8, 3)))
 
     def centerline(self, n: int = 101) -> Array:
         """Points of the centreline B(s, 0, 0), s in [-sigma_1, sigma_1], (n, 3)."""
