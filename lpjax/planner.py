@@ -853,6 +853,11 @@ def plan(
     history: list[dict[str, Any]] = []
     stages: list[dict[str, Any]] = []
     notes = list(tr.notes)
+    if pinfo.get("stopped_early"):
+        notes.append(
+            f"penalty phase stopped after {pinfo['steps']} Adam steps: time limit of "
+            f"{budget:g} s reached"
+        )
     y = None
     res: SolveResult | None = None
     iters = 0
