@@ -795,10 +795,11 @@ def plan(
             ``initial.BLOCK`` Adam steps), every NLP stage (checked every
             iteration, in the line search and inside OSQP) and the refinements; a
             run that hits it ends with status ``time_limit`` and its last iterate,
-            labelled as such. JAX compilations are not interruptible and do not count
-            against the budget (``compile_seconds``; cached after the first call); the
-            result assembly after the limit (one dense clearance evaluation) is not
-            bounded either.
+            labelled as such (``unsafe`` if it came during the dense-check
+            refinements, with the reason in the message). JAX compilations are not
+            interruptible and do not count against the budget (``compile_seconds``;
+            cached after the first call); the result assembly after the limit (one
+            dense clearance evaluation) is not bounded either.
         initial_guess: spline control points (:class:`SplineGuess`) or a previous
             :class:`PlanResult` to start from instead of the automatic detours (the
             penalty phase still runs on it).
