@@ -22,6 +22,7 @@ from lpjax.geometry.shapes import BentCuboid
 from lpjax.planner import PlanResult, continuation_schedule, plan
 from lpjax.scenarios import load_scenario
 from lpjax.se3 import quat_to_matrix
+from lpjax.trajectory.initial import PenaltyOptions
 
 
 @pytest.fixture(scope="module")
@@ -318,10 +319,12 @@ def test_wall_clock_limit_is_honoured():
     compilations, which are not interruptible and vary with the machine's load.
     """
     limit = 2.0
-    r = plan(load_scenario("paper-rigid"), verbose=False, time_limit=limit)
+    # a penalty phase far longer than the budget (10^5 Adam steps: minutes) ...
+    penalty = PenaltyOptions(steps=100_000)
+    r = plan(load_scenario("paper-rigid"), verbose=False, time_limit=limit, penalty=penalty)
     assert r.status == "time_limit", (r.status, r.message)
     assert "best iterate" in r.message
-    # the penalty phase (several seconds of Adam steps here) was cut short ...
+    # ... was cut short
     assert any("penalty phase stopped" in n for n in r.notes), r.notes
     # ... and the NLP stage that followed stopped at once
     assert len(r.stages) == 1 and r.stages[0]["status"] == "time_limit"
