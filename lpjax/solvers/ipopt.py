@@ -26,7 +26,7 @@ import jax
 import numpy as np
 import scipy.sparse as sp
 
-from .nlp import NLP, CompiledNLP, SolveResult, Status, compile_nlp, kkt_residuals
+from .nlp import NLP, CompiledNLP, SolveResult, Status, ensure_compiled, kkt_residuals
 
 jax.config.update("jax_enable_x64", True)
 
@@ -199,15 +199,7 @@ def solve_ipopt(
     import casadi as ca
 
     o = options if options is not None else IpoptOptions()
-    t_compile = 0.0
-    if isinstance(nlp, CompiledNLP):
-        cnlp = nlp
-    elif isinstance(nlp, NLP):
-        t = time.perf_counter()
-        cnlp = compile_nlp(nlp, params, x0)
-        t_compile = time.perf_counter() - t
-    else:
-        raise ValueError("nlp must be an NLP or a CompiledNLP")
+    cnlp, t_compile = ensure_compiled(nlp, params, x0)
     n, me, mi = cnlp.n, cnlp.m_eq, cnlp.m_in
     x0 = np.asarray(x0, dtype=np.float64).reshape(-1)
     if x0.shape != (n,):

@@ -849,6 +849,18 @@ def compile_nlp(
 # ----------------------------------------------------------------------------------------
 
 
+def ensure_compiled(nlp: Any, params: Any, x0: Any) -> tuple[CompiledNLP, float]:
+    """``(compiled NLP, seconds spent compiling)`` for an :class:`NLP` or a
+    :class:`CompiledNLP` (returned as is, 0 s): the entry of both solvers."""
+    if isinstance(nlp, CompiledNLP):
+        return nlp, 0.0
+    if isinstance(nlp, NLP):
+        t = time.perf_counter()
+        cnlp = compile_nlp(nlp, params, x0)
+        return cnlp, time.perf_counter() - t
+    raise ValueError("nlp must be an NLP or a CompiledNLP")
+
+
 def kkt_residuals(
     x: np.ndarray,
     grad: np.ndarray,

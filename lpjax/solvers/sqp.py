@@ -113,7 +113,7 @@ from .nlp import (
     KKTResiduals,
     SolveResult,
     Status,
-    compile_nlp,
+    ensure_compiled,
     kkt_residuals,
 )
 
@@ -1324,15 +1324,7 @@ def solve(
         the returned ``x``; otherwise ``x`` is the best iterate (``best_iterate``).
     """
     o = options if options is not None else SQPOptions()
-    t_compile = 0.0
-    if isinstance(nlp, CompiledNLP):
-        cnlp = nlp
-    elif isinstance(nlp, NLP):
-        t = time.perf_counter()
-        cnlp = compile_nlp(nlp, params, x0)
-        t_compile = time.perf_counter() - t
-    else:
-        raise ValueError("nlp must be an NLP or a CompiledNLP")
+    cnlp, t_compile = ensure_compiled(nlp, params, x0)
     n = cnlp.n
     x = np.asarray(x0, dtype=np.float64).reshape(-1)
     if x.shape != (n,):
