@@ -343,3 +343,27 @@ def test_shapes_of_outputs():
     assert lp_norm(x, SIGMA, 4.0).shape == (2, 3)
     assert lp_norm_grad(x, SIGMA, 4.0).shape == (2, 3, 3)
     assert lp_norm_hess(x, SIGMA, 4.0).shape == (2, 3, 3, 3)
+
+
+@pytest.mark.parametrize("p", [2.0, 4.0, 200.0, 1000.0])
+def test_integer_exponent_powering_matches_exp_log_path(p):
+    """A scalar integer p takes exact binary powering; a batch of exponents takes
+    exp(e log r). Both must agree (value, gradient, Hessian, d/dp) to rounding, and
+    p one ulp-ish away from the integer (general path) must be continuous with it."""
+    rng = np.random.default_rng(7)
+    pts = rng.standard_normal((64, 3)) * np.exp(rng.uniform(-3, 3, (64, 1)))
+    pts[:4, 1] = 0.0
+    batch_p = np.full(64, p)  # p.ndim > 0: the exp/log path
+    for f, rtol in ((_norm, 4 * EPS), (_grad, 8 * p * EPS), (_hess, 16 * p * EPS)):
+        fast = np.asarray(f(pts, SIGMA, p))
+        general = np.asarray(f(pts, SIGMA, batch_p))
+        np.testing.assert_allclose(fast, general, rtol=rtol, atol=1e-300)
+    near = np.asarray(_norm(pts, SIGMA, p * (1.0 + 1e-12)))
+    np.testing.assert_allclose(np.asarray(_norm(pts, SIGMA, p)), near, rtol=1e-10)
+    # dN/dp: per point through vmap (scalar p inside), and as the gradient of the sum
+    # over a batch of exponents (one exponent per point: the exp/log path).
+    dndp = jax.vmap(jax.grad(lp_norm, argnums=2), in_axes=(0, None, None))(pts, SIGMA, p)
+    dndp_batch = jax.grad(lambda q: jnp.sum(lp_norm(pts, SIGMA, q)))(batch_p)
+    np.testing.assert_allclose(
+        np.asarray(dndp), np.asarray(dndp_batch), rtol=8 * p * EPS, atol=1e-300
+    )
