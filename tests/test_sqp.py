@@ -23,6 +23,7 @@ from lpjax.solvers import (
     solve,
     solve_ipopt,
 )
+from lpjax.solvers.sqp import _SQP
 
 # ------------------------------------------------------------------ Hock-Schittkowski
 
@@ -381,3 +382,71 @@ def test_options_validation():
         solve(nlp, np.zeros(3))
     with pytest.raises(ValueError, match="y0"):
         solve(nlp, np.array(x0), y0=(np.zeros(2), np.zeros(0)))
+
+
+# A 13 x 13 principal submatrix of a Lagrangian Hessian met on paper-bendable, on which
+# SuperLU's forced diagonal pivoting called BLAS with invalid arguments (scipy 1.x: 'On
+# entry to DTRSV parameter number 6 had an illegal value' on stdout): zero diagonal
+# entries. Upper triangle (i, j, value).
+_SUPERLU_TRAP = [
+    (0, 0, 0.680951660673483),
+    (0, 1, 0.030417043407857704),
+    (1, 1, 0.8368845343156197),
+    (0, 2, -0.12900132641969445),
+    (1, 2, 0.07591469308156244),
+    (2, 2, 0.8698444402270157),
+    (0, 3, -0.006166057551688035),
+    (1, 3, -0.1279561053669363),
+    (2, 3, 0.0907331073058856),
+    (3, 3, 0.8950256919954483),
+    (1, 4, -0.0061587709251966095),
+    (2, 4, -0.1262135204633),
+    (3, 4, 0.07945933417925911),
+    (4, 4, 0.8136841836429106),
+    (2, 5, -0.006140868583811343),
+    (3, 5, -0.13031500210208327),
+    (4, 5, 0.013511014638611275),
+    (5, 5, 0.6551529041677014),
+    (6, 6, 0.04651162731509299),
+    (6, 7, 4.295287839339644e-07),
+    (7, 7, 0.04641884670973082),
+    (0, 8, 1.2567790812502746e-08),
+    (0, 9, 2.391681080612511e-07),
+    (1, 9, 3.530302478349621e-10),
+    (0, 10, 3.834063262401771e-06),
+    (1, 10, 1.2057079466292644e-06),
+    (2, 10, 4.400393965799906e-10),
+    (0, 11, 1.7240349871373207e-06),
+    (1, 11, 7.447767049241203e-06),
+    (2, 11, 2.0107038751428536e-06),
+    (3, 11, 3.1419211749836534e-11),
+    (0, 12, -1.1120270134442488e-13),
+    (1, 12, -7.116528075233924e-09),
+    (2, 12, -2.6360044340174503e-08),
+    (3, 12, -6.101914628167823e-09),
+]
+
+
+def _trap_matrix():
+    i, j, v = (np.array(c) for c in zip(*_SUPERLU_TRAP, strict=True))
+    upper = sp.coo_matrix((v, (i, j)), shape=(13, 13))
+    return sp.csc_matrix(upper + sp.triu(upper, k=1).T)
+
+
+def test_positive_definiteness_check_is_right_and_silent_on_a_superlu_trap(capfd):
+    """_is_pd answers from the diagonal where one entry is not positive, so nothing
+    reaches stdout (the BLAS messages corrupted the JSON lines of the benchmarks), and
+    its answers agree with dense eigenvalues."""
+    M = _trap_matrix()
+    assert np.linalg.eigvalsh(M.toarray()).min() < 0.0
+    assert _SQP._is_pd(M) is False
+    shifted = sp.csc_matrix(M + 0.5 * sp.identity(13))
+    assert np.linalg.eigvalsh(shifted.toarray()).min() > 0.0
+    assert _SQP._is_pd(shifted) is True
+    # positive diagonal but indefinite: the pivots decide
+    indefinite = sp.csc_matrix(M + 1e-12 * sp.identity(13))
+    assert np.all(indefinite.diagonal() > 0)
+    assert np.linalg.eigvalsh(indefinite.toarray()).min() < 0.0
+    assert _SQP._is_pd(indefinite) is False
+    out = capfd.readouterr().out
+    assert out == "", out

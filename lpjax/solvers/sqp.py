@@ -852,6 +852,12 @@ class _SQP:
         Ms = sp.csc_matrix(M)
         if not np.all(np.isfinite(Ms.data)):
             return False
+        # A positive definite matrix has a positive diagonal. Checking it first is not
+        # only cheaper: SuperLU's forced diagonal pivoting on a matrix with a
+        # non-positive diagonal entry can call BLAS with an invalid leading dimension
+        # (DTRSV / DGEMV "parameter ... had an illegal value", printed on stdout).
+        if not np.all(Ms.diagonal() > 0.0):
+            return False
         try:
             lu = spla.splu(
                 Ms,
