@@ -45,6 +45,14 @@ driven); for the bendable one the node time scales are NLP unknowns
 Status strings: ``solved``, ``max_iterations``, ``infeasible``, ``qp_failure``,
 ``non_finite``, ``time_limit``, ``unsafe`` (converged, but the dense check failed after
 all refinements), ``line_search_failure``, ``solver_failure``.
+
+``infeasible`` has two sources. Before anything is solved, :mod:`lpjax.reachability`
+tries to prove that the goal is sealed off from the start (the robot's inscribed ball
+cannot pass between the obstacles' inscribed boxes on a voxel grid); when it succeeds
+the plan ends at once with the proof as message, iterations 0, the straight-line
+guess as the (unsafe) trajectory and NaN KKT residual and violation (no NLP was
+solved). Otherwise a solver may end in local infeasibility (a stationary point of the
+constraint violation), which is not a proof.
 """
 
 from __future__ import annotations
@@ -63,6 +71,7 @@ from . import _config  # noqa: F401  (x64)
 from ._pytree import build
 from .collision.clearance import clearance
 from .io import atomic_savez, atomic_write_json, json_safe
+from .reachability import Reachability, reachability
 from .scenarios.model import Scenario
 from .se3 import Pose
 from .solvers.nlp import CompiledNLP, SolveResult, Status, compile_nlp
@@ -170,8 +179,9 @@ class PlanResult:
             quaternion gauge, proximal): ``cost`` minus the smoothed paper terms.
         final_time: T_f (honours the speed and rate bounds on the dense samples).
         iterations: NLP iterations over all stages and refinements.
-        kkt_residual: KKT error of the last solve (max of scaled residuals).
-        max_violation: constraint violation of the last solve.
+        kkt_residual: KKT error of the last solve (max of scaled residuals); NaN when
+            no NLP was solved (goal proven unreachable).
+        max_violation: constraint violation of the last solve; NaN likewise.
         solve_seconds: wall time of the whole plan except compilation.
         compile_seconds: time spent compiling (NLP derivatives, penalty phase, and the
             first call of each clearance configuration in this process).
@@ -771,6 +781,52 @@ def _history_rows(res: SolveResult, stage: int, p: float, it0: int, t0: float) -
     return rows
 
 
+def _infeasible_result(
+    pl_: Planner, guess: SplineGuess | None, cert: Reachability, solver: str, t_start: float
+) -> PlanResult:
+    """The result of a plan proven infeasible before any solve: status ``infeasible``,
+    the proof as message, and the start guess (straight line, no penalty phase) as
+    the labelled, unsafe trajectory. No NLP was solved: ``kkt_residual`` and
+    ``max_violation`` are NaN (``null`` in result.json), ``iterations`` 0."""
+    tr = pl_.transcription
+    p_last = pl_.schedule[-1]
+    x, _ = pl_.initial_point(guess, PenaltyOptions(steps=0))
+    dense_tau = pl_.dense_tau()
+    g = tr.guess_from_x(x)
+    s_nodes = np.asarray(tr.unpack(x)["s"]) if tr.time_variable else None
+    traj, tf, _ = pl_.trajectory(g, dense_tau, s_nodes)
+    dense_min = float(np.min(pl_.clearance_at(g, dense_tau, p_last)["value"]))
+    margin = np.full((tr.n_nodes, tr.n_obs), float(pl_.scenario.planner.safety_margin))
+    costs = pl_.costs(x, p_last, traj)
+    compile_s = pl_.compile_seconds
+    return PlanResult(
+        status="infeasible",
+        message=cert.reason,
+        cost=float(sum(costs["terms"].values())),
+        path_length=costs["length"],
+        paper_cost=costs["paper"],
+        rotation_cost=costs["rotation"],
+        regulariser_cost=costs["regularisers"],
+        final_time=float(tf),
+        iterations=0,
+        kkt_residual=math.nan,
+        max_violation=math.nan,
+        solve_seconds=float(time.perf_counter() - t_start - compile_s),
+        compile_seconds=float(compile_s),
+        dense_min_clearance=dense_min,
+        shape_models=pl_.shape_models(),
+        scenario=pl_.scenario,
+        trajectory=traj,
+        collocation=pl_.collocation_data(x, p_last, margin, tf),
+        history=[],
+        formulation=pl_.formulation,
+        notes=[*tr.notes, "no NLP solved: the goal is proven unreachable (lpjax.reachability)"],
+        stages=[],
+        solver=solver,
+        controls=g,
+    )
+
+
 def plan(
     scenario: Scenario,
     *,
@@ -840,6 +896,12 @@ def plan(
         raise ValueError(
             f"initial_guess: expected {tr.n_ctrl} control points, got {guess.position.shape[0]}"
         )
+    # A proof that no safe path exists (the goal sealed off from the start) ends the
+    # plan before any solve: a local NLP solver could only fail without a verdict.
+    cert = reachability(pl_.scenario, p=pl_.schedule[-1])
+    if cert.reachable is False:
+        log(f"  {cert.reason}")
+        return _infeasible_result(pl_, guess, cert, solver, t_start)
     t0 = time.perf_counter()
     x, pinfo = pl_.initial_point(guess, penalty, deadline=t_start + budget)  # + its compile
     log(

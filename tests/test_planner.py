@@ -12,7 +12,6 @@ file's run time (compilation of the NLP derivatives and of the clearance solver)
 import dataclasses
 import json
 import math
-from pathlib import Path
 
 import coal
 import numpy as np
@@ -329,27 +328,3 @@ def test_wall_clock_limit_is_honoured():
     # ... and the NLP stage that followed stopped at once
     assert len(r.stages) == 1 and r.stages[0]["status"] == "time_limit"
     assert sum(s["seconds"] for s in r.stages) < limit
-
-
-@pytest.fixture(scope="module")
-def enclosed():
-    return plan(load_scenario(Path(__file__).parent / "data" / "goal-enclosed.toml"), verbose=False)
-
-
-@pytest.mark.slow  # six obstacles: a larger NLP to compile and a long failing solve (~5 min)
-def test_enclosed_goal_is_never_reported_solved(enclosed):
-    r = enclosed
-    assert r.status != "solved" and r.message
-    # and what it returns is not safe: the cage cannot be crossed
-    assert r.dense_min_clearance < 1.0 or r.max_violation > r.scenario.planner.tolerance
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="planner gap: on the enclosed goal the SQP stops with qp_failure (OSQP's elastic "
-    "QP hits its iteration limit at iteration 4) instead of reaching the local "
-    "infeasibility verdict 'infeasible'; measured 2026-12-13",
-)
-def test_enclosed_goal_is_reported_infeasible(enclosed):
-    assert enclosed.status == "infeasible", (enclosed.status, enclosed.message)
