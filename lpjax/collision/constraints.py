@@ -498,15 +498,18 @@ def _jac_kernel(form):
             pt = build(Pose, position=pos, quaternion=quat)
             return kern(r, pt, obs, pose_j, vv, ll, margin).stacked()
 
-        kappa = rob.curvature if isinstance(rob, BentCuboid) else jnp.zeros(())
+        bent = isinstance(rob, BentCuboid)
+        kappa = rob.curvature if bent else jnp.zeros(())
         args = (pose_t.position, pose_t.quaternion, kappa, v, lam)
         res = kern(rob, pose_t, obs, pose_j, v, lam, margin)
-        jac = jax.jacfwd(stacked, argnums=(0, 1, 2, 3, 4))(*args)
-        d_pos, d_quat, d_k, d_v, d_lam = jac
-        if not isinstance(rob, BentCuboid):
-            d_k = jnp.zeros_like(d_k)
-        if form == "paper":
-            d_lam = jnp.zeros_like(d_lam)
+        # Tangents only where the residuals depend on the argument: no curvature for a
+        # regular robot, no multiplier in the paper form (fewer jvp directions).
+        argnums = (0, 1) + ((2,) if bent else ()) + (3,) + ((4,) if form != "paper" else ())
+        jac = dict(zip(argnums, jax.jacfwd(stacked, argnums=argnums)(*args), strict=True))
+        n_res = res.stacked().shape[0]
+        d_pos, d_quat, d_v = jac[0], jac[1], jac[3]
+        d_k = jac[2] if bent else jnp.zeros((n_res,))
+        d_lam = jac[4] if form != "paper" else jnp.zeros((n_res,))
         return res, d_pos, d_quat, d_k, d_v, d_lam
 
     return f
