@@ -4,7 +4,9 @@ Solves the paper's two experiments (``paper-rigid``, ``paper-bendable``) with th
 iteration table printed live, writes one folder per scenario (result.json,
 trajectory.npz, scenario.toml, the figure PNGs and animation.gif, see
 ``lpjax solve --help``), prints a summary table and writes it to
-``OUT/summary.json``. It also draws a gallery of the Lp shape models and of every
+``OUT/summary.json``. The scenarios are solved in parallel worker processes (one
+each, their progress lines prefixed with the scenario name; ``--sequential`` for one
+after the other). It also draws a gallery of the Lp shape models and of every
 built-in scenario into ``OUT/gallery/``. If the planner is not available in this
 installation, only the gallery is drawn, and the demo says so.
 """
@@ -12,9 +14,13 @@ installation, only the gallery is drawn, and the demo says so.
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
 import sys
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -81,8 +87,93 @@ def _planner_available() -> tuple[bool, str]:
     return True, ""
 
 
-def run(out: Path, scenarios: Sequence[str] = DEMO_SCENARIOS, animation: bool = True) -> int:
-    """Run the demo into ``out``; returns the exit code (0 when every scenario solved)."""
+def _row_from_folder(name: str, folder: Path) -> dict[str, Any]:
+    """The summary row of a result folder written by a worker (its result.json)."""
+    d = json.loads((folder / "result.json").read_text())
+    row: dict[str, Any] = {"scenario": name}
+    for _, key, _ in _COLUMNS[1:]:
+        row[key] = d.get(key)
+    return row
+
+
+def stream_processes(
+    commands: dict[str, list[str]], meanwhile: Callable[[], Any] | None = None
+) -> dict[str, int]:
+    """Run the commands at once, printing each output line live as ``[name] line``.
+
+    ``meanwhile`` is called in this thread once they have started. Returns the exit
+    code of each. Output is unbuffered in Python children (``PYTHONUNBUFFERED``), so
+    progress tables appear as they are printed.
+    """
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    lock = threading.Lock()
+    procs = {
+        name: subprocess.Popen(
+            argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+        )
+        for name, argv in commands.items()
+    }
+
+    def pump(name: str, proc: subprocess.Popen) -> None:
+        assert proc.stdout is not None
+        with proc.stdout:
+            for line in proc.stdout:
+                with lock:
+                    print(f"[{name}] {line}", end="", flush=True)
+
+    threads = [threading.Thread(target=pump, args=kv, daemon=True) for kv in procs.items()]
+    for t in threads:
+        t.start()
+    if meanwhile is not None:
+        meanwhile()
+    codes = {name: proc.wait() for name, proc in procs.items()}
+    for t in threads:
+        t.join()
+    return codes
+
+
+def _solve_parallel(
+    out: Path, scenarios: Sequence[str], animation: bool
+) -> tuple[list[dict[str, Any]], dict[str, list[Path]], int, list[Path]]:
+    """Every scenario in its own worker process (both cores busy), the gallery drawn
+    meanwhile; returns (rows, files written, exit code, gallery files)."""
+    commands = {
+        name: [sys.executable, "-m", "lpjax.demo", "--worker", name, "--out", str(out / name)]
+        + ([] if animation else ["--no-animation"])
+        for name in scenarios
+    }
+    print(f"solving {', '.join(scenarios)} in parallel (one process each)", flush=True)
+    gallery: list[Path] = []
+    launched = time.time()
+    codes = stream_processes(commands, lambda: gallery.extend(draw_gallery(out / "gallery")))
+    rows, written, code = [], {}, 0
+    for name in scenarios:
+        folder = out / name
+        res = folder / "result.json"
+        # written by this worker (not left over from an earlier demo in the same OUT)
+        if codes[name] in (0, 1) and res.is_file() and res.stat().st_mtime >= launched - 1.0:
+            row = _row_from_folder(name, folder)
+            written[name] = sorted(f for f in folder.iterdir() if f.is_file())
+        else:
+            row = {"scenario": name, "status": f"error (exit code {codes[name]})"}
+        rows.append(row)
+        if row["status"] != "solved":
+            code = 1
+    return rows, written, code, gallery
+
+
+def run(
+    out: Path,
+    scenarios: Sequence[str] = DEMO_SCENARIOS,
+    animation: bool = True,
+    parallel: bool = False,
+) -> int:
+    """Run the demo into ``out``; returns the exit code (0 when every scenario solved).
+
+    ``parallel``: solve the scenarios in concurrent worker processes (what ``make
+    demo`` does; their progress lines are prefixed with the scenario name), else one
+    after the other in this process.
+    """
     from . import io as lio
     from .cli import solve_to_dir
 
@@ -92,7 +183,10 @@ def run(out: Path, scenarios: Sequence[str] = DEMO_SCENARIOS, animation: bool = 
     rows: list[dict[str, Any]] = []
     written: dict[str, list[Path]] = {}
     code = 0
-    if ok:
+    gallery: list[Path] | None = None
+    if ok and parallel and len(scenarios) > 1:
+        rows, written, code, gallery = _solve_parallel(out, scenarios, animation)
+    elif ok:
         for name in scenarios:
             print(f"\n=== lpjax solve {name} --out {out / name} ===", flush=True)
             try:
@@ -114,8 +208,10 @@ def run(out: Path, scenarios: Sequence[str] = DEMO_SCENARIOS, animation: bool = 
                 code = 1
     else:
         print(f"lpjax.planner is not available ({why}); drawing the geometry gallery only.")
-    print("\n=== gallery ===", flush=True)
-    written["gallery"] = draw_gallery(out / "gallery")
+    if gallery is None:
+        print("\n=== gallery ===", flush=True)
+        gallery = draw_gallery(out / "gallery")
+    written["gallery"] = gallery
     wall = time.perf_counter() - t0
     if rows:
         table = format_table(rows)
@@ -147,14 +243,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         help=f"scenario to solve (repeatable; default {' '.join(DEMO_SCENARIOS)})",
     )
     ap.add_argument("--no-animation", action="store_true", help="skip the GIFs")
+    ap.add_argument(
+        "--sequential",
+        action="store_true",
+        help="solve the scenarios one after the other in this process (default: in "
+        "parallel worker processes)",
+    )
+    ap.add_argument("--worker", metavar="NAME", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    from .cli import EXIT_BAD_INPUT, enable_compilation_cache
+    from .cli import EXIT_BAD_INPUT, enable_compilation_cache, solve_to_dir
     from .io import InputError
 
     enable_compilation_cache()
 
     try:
-        return run(Path(args.out), args.scenario or DEMO_SCENARIOS, not args.no_animation)
+        if args.worker:  # one scenario into --out (a child of the parallel demo)
+            result, _ = solve_to_dir(
+                args.worker, Path(args.out), animation=not args.no_animation, exact_check=False
+            )
+            return 0 if result.status == "solved" else 1
+        return run(
+            Path(args.out),
+            args.scenario or DEMO_SCENARIOS,
+            not args.no_animation,
+            parallel=not args.sequential,
+        )
     except InputError as e:
         print(f"lpjax.demo: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

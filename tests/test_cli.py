@@ -14,6 +14,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -695,6 +696,71 @@ def test_demo_with_a_planner(tmp_path, capsys, monkeypatch, fake_plan, fast_figu
     assert [r["scenario"] for r in table["rows"]] == ["paper-rigid", "paper-bendable"]
     header = "scenario        status  cost"
     assert header in stdout and "dense_min_clearance" in stdout and "wall time" in stdout
+
+
+def test_stream_processes_prefixes_live_lines_and_returns_codes(capsys):
+    from lpjax.demo import stream_processes
+
+    called = []
+    codes = stream_processes(
+        {
+            "a": [sys.executable, "-c", "print('one'); print('two')"],
+            "b": [sys.executable, "-c", "import sys; print('err', file=sys.stderr); sys.exit(3)"],
+        },
+        meanwhile=lambda: called.append(True),
+    )
+    out = capsys.readouterr().out.splitlines()
+    assert codes == {"a": 0, "b": 3} and called == [True]
+    assert out.count("[a] one") == 1 and "[a] two" in out and "[b] err" in out
+    assert out.index("[a] one") < out.index("[a] two")
+
+
+def test_parallel_demo_builds_the_table_from_the_workers_folders(tmp_path, monkeypatch, capsys):
+    """The parent's side of the parallel demo: one worker solved, one ended unsolved, a
+    stale folder from an earlier run is not mistaken for a result."""
+    from lpjax import demo
+
+    out = tmp_path / "out"
+    (out / "c").mkdir(parents=True)
+    (out / "c" / "result.json").write_text(json.dumps({"status": "solved", "cost": 9.0}))
+    old = time.time() - 3600
+    os.utime(out / "c" / "result.json", (old, old))
+    seen = {}
+
+    def fake_stream(commands, meanwhile=None):
+        seen.update(commands)
+        for name, status in (("a", "solved"), ("b", "max_iterations")):
+            (out / name).mkdir(parents=True, exist_ok=True)
+            d = {"status": status, "cost": 1.5, "iterations": 7, "final_time": 2.0}
+            (out / name / "result.json").write_text(json.dumps(d))
+        if meanwhile is not None:
+            meanwhile()
+        return {"a": 0, "b": 1, "c": 1}
+
+    monkeypatch.setattr(demo, "_planner_available", lambda: (True, ""))
+    monkeypatch.setattr(demo, "stream_processes", fake_stream)
+    monkeypatch.setattr(demo, "draw_gallery", lambda g: [g / "shapes.png"])
+    code = demo.run(out, ["a", "b", "c"], animation=False, parallel=True)
+    assert code == 1
+    assert all(cmd[1:4] == ["-m", "lpjax.demo", "--worker"] for cmd in seen.values())
+    assert all("--no-animation" in cmd for cmd in seen.values())
+    rows = json.loads((out / "summary.json").read_text())["rows"]
+    assert [(r["scenario"], r["status"]) for r in rows] == [
+        ("a", "solved"),
+        ("b", "max_iterations"),
+        ("c", "error (exit code 1)"),
+    ]
+    assert rows[0]["iterations"] == 7 and rows[0]["cost"] == 1.5
+    assert "in parallel" in capsys.readouterr().out
+
+
+def test_demo_worker_solves_one_scenario(tmp_path, fake_plan, fast_figures):
+    from lpjax import demo
+
+    argv = ["--worker", "paper-rigid", "--out", str(tmp_path / "w"), "--no-animation"]
+    assert demo.main(argv) == 0
+    assert [c["name"] for c in fake_plan.calls] == ["paper-rigid"]
+    assert json.loads((tmp_path / "w" / "result.json").read_text())["status"] == "solved"
 
 
 def test_demo_without_planner_draws_gallery(tmp_path, capsys, monkeypatch):
