@@ -76,7 +76,8 @@ def _box_mesh(hl, kappa, n_long=80, n_short=6):
 def _coal_mesh(verts, tris):
     m = coal.BVHModelOBBRSS()
     m.beginModel(len(tris), len(verts))
-    m.addSubModel(verts, tris)
+    m.addVertices(np.asarray(verts, dtype=np.float64))
+    m.addTriangles(np.asarray(tris, dtype=np.int64))
     m.endModel()
     return m
 
