@@ -145,8 +145,15 @@ def detour_candidates(tr: Transcription, p: float, grid: int = 6) -> list[Spline
     line = tr.straight_line()
     x = tr.pack(line, np.zeros((tr.n_nodes, tr.n_obs, 3)))
     tau = np.linspace(0.0, 1.0, 4 * tr.n_nodes)
-    st = _sample_states(tr, jnp.asarray(x), tr.spline.basis(tau, 0))
-    hit = np.min(np.asarray(surface_margins(tr, st, p, grid)), axis=(0, 2)) < 1.0
+
+    # one compiled call (run op by op, the bent robot's surface samples took ~10 s)
+    basis = tr.spline.basis(tau, 0)
+
+    @jax.jit
+    def margins(xx, pp):
+        return jnp.min(surface_margins(tr, _sample_states(tr, xx, basis), pp, grid), axis=(0, 2))
+
+    hit = np.asarray(margins(jnp.asarray(x), p)) < 1.0
     cands = [line]
     d_line = tr.p_goal - tr.p_start
     length = np.linalg.norm(d_line)
