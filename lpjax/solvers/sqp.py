@@ -333,6 +333,9 @@ def _active_set_refine(
     # dual regularisation small against the Schur complement A P^-1 A^T ~ 1/|P|
     reg = 1e-10 / (1.0 + float(np.max(np.abs(P.diagonal()), initial=0.0)))
     W_prev: np.ndarray | None = None
+    # KKT assembly from triplets (sp.bmat per working set cost ~2 ms a call)
+    Pc = sp.coo_matrix(P)
+    Ar = sp.csr_matrix(A)
     for _ in range(max_iter):
         ax = A @ x
         lo = eq | (fl & (y + (ax - l) < 0))
@@ -341,17 +344,29 @@ def _active_set_refine(
         if W_prev is not None and np.array_equal(W, W_prev):
             break
         W_prev = W
-        AW = A[np.flatnonzero(W)]
+        AW = Ar[np.flatnonzero(W)].tocoo()
         k = AW.shape[0]
         b = np.where(lo, l, u)[W]
-        K0 = sp.bmat([[P, AW.T], [AW, sp.csc_matrix((k, k))]], format="csc")
-        Kr = sp.bmat([[P, AW.T], [AW, -reg * sp.identity(k)]], format="csc")
+        diag = n + np.arange(k)
+        Kr = sp.csc_matrix(
+            (
+                np.concatenate([Pc.data, AW.data, AW.data, np.full(k, -reg)]),
+                (
+                    np.concatenate([Pc.row, AW.col, n + AW.row, diag]),
+                    np.concatenate([Pc.col, n + AW.row, AW.col, diag]),
+                ),
+            ),
+            shape=(n + k, n + k),
+        )
         rhs = np.concatenate([-q, b])
         try:
             lu = spla.splu(Kr)
             s = lu.solve(rhs)
             for _ in range(5):
-                s = s + lu.solve(rhs - K0 @ s)
+                # residual of the unregularised system: K0 = Kr + reg on the multipliers
+                res = rhs - Kr @ s
+                res[n:] -= reg * s[n:]
+                s = s + lu.solve(res)
         except Exception:
             return None
         if not np.all(np.isfinite(s)):
