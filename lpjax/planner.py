@@ -781,6 +781,66 @@ def _history_rows(res: SolveResult, stage: int, p: float, it0: int, t0: float) -
     return rows
 
 
+def _assemble_result(
+    pl_: Planner,
+    x: np.ndarray,
+    p_last: float,
+    margin: np.ndarray,
+    dense_min: float | None,
+    *,
+    status: str,
+    message: str,
+    cost: float | None,
+    iterations: int,
+    kkt_residual: float,
+    max_violation: float,
+    history: list[dict[str, Any]],
+    notes: list[str],
+    stages: list[dict[str, Any]],
+    solver: str,
+    t_start: float,
+) -> PlanResult:
+    """The :class:`PlanResult` at ``x`` and exponent ``p_last``: trajectory on the
+    dense samples, collocation data, costs. ``dense_min`` None: evaluated here;
+    ``cost`` None: the objective terms at ``x``."""
+    tr = pl_.transcription
+    dense_tau = pl_.dense_tau()
+    g = tr.guess_from_x(x)
+    s_nodes = np.asarray(tr.unpack(x)["s"]) if tr.time_variable else None
+    traj, tf, _ = pl_.trajectory(g, dense_tau, s_nodes)
+    if dense_min is None:
+        dense_min = float(np.min(pl_.clearance_at(g, dense_tau, p_last)["value"]))
+    colloc = pl_.collocation_data(x, p_last, margin, tf)
+    costs = pl_.costs(x, p_last, traj)
+    compile_s = pl_.compile_seconds
+    return PlanResult(
+        status=status,
+        message=message,
+        cost=float(sum(costs["terms"].values()) if cost is None else cost),
+        path_length=costs["length"],
+        paper_cost=costs["paper"],
+        rotation_cost=costs["rotation"],
+        regulariser_cost=costs["regularisers"],
+        final_time=float(tf),
+        iterations=int(iterations),
+        kkt_residual=float(kkt_residual),
+        max_violation=float(max_violation),
+        solve_seconds=float(time.perf_counter() - t_start - compile_s),
+        compile_seconds=float(compile_s),
+        dense_min_clearance=float(dense_min),
+        shape_models=pl_.shape_models(),
+        scenario=pl_.scenario,
+        trajectory=traj,
+        collocation=colloc,
+        history=history,
+        formulation=pl_.formulation,
+        notes=notes,
+        stages=stages,
+        solver=solver,
+        controls=g,
+    )
+
+
 def _infeasible_result(
     pl_: Planner, guess: SplineGuess | None, cert: Reachability, solver: str, t_start: float
 ) -> PlanResult:
@@ -789,41 +849,25 @@ def _infeasible_result(
     the labelled, unsafe trajectory. No NLP was solved: ``kkt_residual`` and
     ``max_violation`` are NaN (``null`` in result.json), ``iterations`` 0."""
     tr = pl_.transcription
-    p_last = pl_.schedule[-1]
     x, _ = pl_.initial_point(guess, PenaltyOptions(steps=0))
-    dense_tau = pl_.dense_tau()
-    g = tr.guess_from_x(x)
-    s_nodes = np.asarray(tr.unpack(x)["s"]) if tr.time_variable else None
-    traj, tf, _ = pl_.trajectory(g, dense_tau, s_nodes)
-    dense_min = float(np.min(pl_.clearance_at(g, dense_tau, p_last)["value"]))
     margin = np.full((tr.n_nodes, tr.n_obs), float(pl_.scenario.planner.safety_margin))
-    costs = pl_.costs(x, p_last, traj)
-    compile_s = pl_.compile_seconds
-    return PlanResult(
+    return _assemble_result(
+        pl_,
+        x,
+        pl_.schedule[-1],
+        margin,
+        None,
         status="infeasible",
         message=cert.reason,
-        cost=float(sum(costs["terms"].values())),
-        path_length=costs["length"],
-        paper_cost=costs["paper"],
-        rotation_cost=costs["rotation"],
-        regulariser_cost=costs["regularisers"],
-        final_time=float(tf),
+        cost=None,
         iterations=0,
         kkt_residual=math.nan,
         max_violation=math.nan,
-        solve_seconds=float(time.perf_counter() - t_start - compile_s),
-        compile_seconds=float(compile_s),
-        dense_min_clearance=dense_min,
-        shape_models=pl_.shape_models(),
-        scenario=pl_.scenario,
-        trajectory=traj,
-        collocation=pl_.collocation_data(x, p_last, margin, tf),
         history=[],
-        formulation=pl_.formulation,
         notes=[*tr.notes, "no NLP solved: the goal is proven unreachable (lpjax.reachability)"],
         stages=[],
         solver=solver,
-        controls=g,
+        t_start=t_start,
     )
 
 
@@ -911,7 +955,6 @@ def plan(
         f"({time.perf_counter() - t0:.1f} s)"
     )
     pl_.compile(x)
-    compile_s = pl_.compile_seconds
 
     history: list[dict[str, Any]] = []
     stages: list[dict[str, Any]] = []
@@ -1019,19 +1062,6 @@ def plan(
             x, y = r.x, r
     if failed:
         x = res.x
-    tr = pl_.transcription
-    dense_tau = pl_.dense_tau()
-
-    g = tr.guess_from_x(x)
-    s_nodes = np.asarray(tr.unpack(x)["s"]) if tr.time_variable else None
-    traj, tf, s_dense = pl_.trajectory(g, dense_tau, s_nodes)
-    if failed or not math.isfinite(dense_min):
-        cl = pl_.clearance_at(g, dense_tau, p_last)
-        dense_min = float(np.min(cl["value"]))
-    colloc = pl_.collocation_data(x, p_last, margin, tf)
-    costs = pl_.costs(x, p_last, traj)
-
-    if failed:
         status = _STATUS.get(res.status, res.status.value)
         message = res.message
     elif unsafe_msg:
@@ -1041,38 +1071,30 @@ def plan(
         status = "solved"
         message = (
             f"Converged at p = {p_last:g} (KKT error {res.kkt.error:.2e}); dense check passed "
-            f"(min clearance {dense_min:.6f} over {dense_tau.size} samples)."
+            f"(min clearance {dense_min:.6f} over {pl_.dense_tau().size} samples)."
         )
-    total = time.perf_counter() - t_start
-    compile_s = pl_.compile_seconds
-    log(
-        f"lpjax.plan: {status}: cost {res.f:.6f}, path length {costs['length']:.6f}, "
-        f"T_f {tf:.4f}, {iters} iterations, dense min clearance {dense_min:.6f}, "
-        f"{total - compile_s:.2f} s (+ {compile_s:.2f} s compile)"
-    )
-    return PlanResult(
+    result = _assemble_result(
+        pl_,
+        x,
+        p_last,
+        margin,
+        None if failed or not math.isfinite(dense_min) else dense_min,
         status=status,
         message=message,
         cost=float(res.f),
-        path_length=costs["length"],
-        paper_cost=costs["paper"],
-        rotation_cost=costs["rotation"],
-        regulariser_cost=costs["regularisers"],
-        final_time=float(tf),
-        iterations=int(iters),
+        iterations=iters,
         kkt_residual=float(res.kkt.error),
         max_violation=float(res.max_violation),
-        solve_seconds=float(total - compile_s),
-        compile_seconds=float(compile_s),
-        dense_min_clearance=float(dense_min),
-        shape_models=pl_.shape_models(),
-        scenario=pl_.scenario,
-        trajectory=traj,
-        collocation=colloc,
         history=history,
-        formulation=pl_.formulation,
         notes=notes,
         stages=stages,
         solver=solver,
-        controls=g,
+        t_start=t_start,
     )
+    log(
+        f"lpjax.plan: {status}: cost {result.cost:.6f}, path length {result.path_length:.6f}, "
+        f"T_f {result.final_time:.4f}, {iters} iterations, dense min clearance "
+        f"{result.dense_min_clearance:.6f}, {result.solve_seconds:.2f} s "
+        f"(+ {result.compile_seconds:.2f} s compile)"
+    )
+    return result
