@@ -26,9 +26,9 @@ r_i^p = r_i^(p-1) r_i) and one log and one exp for S^(1/p), all shared between t
 value and the gradient (:func:`lp_norm_and_grad`). For a scalar integer exponent
 (the paper's even p) r_i^(p-1) is formed by repeated squaring instead (ten
 multiplications, no log or exp; about 1.3x faster end to end on CPU). Zero
-coordinates are guarded with a double where (no log 0 is formed), and the powers carry a custom JVP
-written with powers (d r^e = e r^(e-1) dr + r^e log r de), so derivatives in x,
-sigma and p are exact, finite and well scaled to every order.
+coordinates are guarded with a double where (no log 0 is formed), and the powers
+carry a custom JVP written with powers (d r^e = e r^(e-1) dr + r^e log r de), so
+derivatives in x, sigma and p are exact, finite and well scaled to every order.
 
 Inputs broadcast explicitly: ``x`` (..., n), ``sigma`` (..., n), ``p`` (...), so the
 functions are safe under ``jax_numpy_rank_promotion="raise"``. The n coordinates are
@@ -95,9 +95,9 @@ def _power_general(rs: Arrays, e: Array) -> Arrays:
 def _pow(rs: Arrays, e: Array) -> Arrays:
     """r^e for each 0 <= r <= 1 in ``rs`` (the n coordinates); e traced."""
     e = jnp.asarray(e, jnp.float64)
-    is_int = (e == jnp.round(e)) & (e >= 0) & (e < 2.0**_INT_BITS)
-    if e.ndim:
+    if e.ndim:  # a batch of exponents
         return _power_general(rs, e)
+    is_int = (e == jnp.round(e)) & (e >= 0) & (e < 2.0**_INT_BITS)
     return jax.lax.cond(is_int, _power_int, _power_general, rs, e)
 
 
