@@ -252,6 +252,26 @@ def test_max_iterations_returns_labelled_best_iterate():
     np.testing.assert_allclose(full.x, np.ones(10), atol=1e-6)
 
 
+def test_no_progress_ends_in_stalled_not_in_max_iterations(monkeypatch):
+    # A line search that accepts the unit step but stays put (as in an active-set
+    # cycle between two points): neither f nor the KKT error can change.
+    def stay(self, pt, st, v0, pvals, Hd, eps, full_only=False):
+        ft, cet, cit = self.fc(pt.x)
+        return 1.0, pt.x.copy(), ft, cet, cit, st
+
+    monkeypatch.setattr(_SQP, "line_search", stay)
+    nlp = _rosenbrock()
+    x0 = np.full(10, -1.2)
+    r = solve(nlp, x0, options=SQPOptions(max_iter=100, stall_iterations=7))
+    assert r.status is Status.STALLED and not r.success and r.best_iterate
+    assert 7 <= r.iterations <= 9, r.iterations
+    assert "best KKT error" in r.message
+    off = solve(nlp, x0, options=SQPOptions(max_iter=30, stall_iterations=0))
+    assert off.status is Status.MAX_ITERATIONS and off.iterations == 30
+    with pytest.raises(ValueError, match="stall_iterations"):
+        SQPOptions(stall_iterations=-1)
+
+
 def test_time_limit_is_honoured():
     nlp = _rosenbrock(slow=0.02)  # every evaluation sleeps 20 ms
     c = compile_nlp(nlp, (), np.full(10, -1.2))

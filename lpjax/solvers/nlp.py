@@ -94,6 +94,7 @@ class Status(enum.Enum):
     NON_FINITE = "non_finite"
     TIME_LIMIT = "time_limit"
     LINE_SEARCH_FAILURE = "line_search_failure"
+    STALLED = "stalled"
     SOLVER_FAILURE = "solver_failure"
 
     @property
@@ -111,6 +112,8 @@ _STATUS_MESSAGES = {
     "their derivatives.",
     Status.TIME_LIMIT: "Wall-clock time limit reached before convergence.",
     Status.LINE_SEARCH_FAILURE: "The line search could not decrease the merit function.",
+    Status.STALLED: "The iterates stopped making progress: neither the objective nor the "
+    "KKT error changed over the stall window.",
     Status.SOLVER_FAILURE: "The external NLP solver reported a failure.",
 }
 

@@ -189,6 +189,11 @@ class SQPOptions:
             does not converge is treated like an infeasible one: elastic mode) [5000].
         osqp_settings: extra OSQP settings (e.g. ``{"rho": 0.1}``) [{}].
         s_max: IPOPT's multiplier scaling threshold [100.0].
+        stall_iterations: stop with status STALLED when, over this many iterations,
+            the smallest KKT error seen has not halved and the objective has not
+            changed by more than 1e-10 relative (an active-set cycle or a point
+            where stationarity cannot be reached, e.g. a degenerate constraint
+            Jacobian); 0 disables the test [25].
     """
 
     max_iter: int = 200
@@ -224,6 +229,7 @@ class SQPOptions:
     qp_max_iter: int = 5000
     osqp_settings: dict[str, Any] = dataclasses.field(default_factory=dict)
     s_max: float = 100.0
+    stall_iterations: int = 25
 
     def __post_init__(self) -> None:
         if self.hessian not in ("exact", "bfgs"):
@@ -240,6 +246,8 @@ class SQPOptions:
             raise ValueError("penalty_update must be 'powell' or 'monotone'")
         if self.multiplier_step not in ("auto", "full", "alpha"):
             raise ValueError("multiplier_step must be 'auto', 'full' or 'alpha'")
+        if self.stall_iterations < 0 or int(self.stall_iterations) != self.stall_iterations:
+            raise ValueError("stall_iterations must be a non-negative integer")
         if not 0 < self.backtrack < 1 or not 0 < self.armijo < 0.5:
             raise ValueError("need 0 < backtrack < 1 and 0 < armijo < 0.5")
 
@@ -1482,10 +1490,13 @@ def solve(
     tight_qp = False
     retries = 0
     last: dict[str, Any] = {"step": None, "alpha": None, "qp": "-", "delta": None}
+    progress: list[tuple[float, float]] = []  # (best KKT error, f) after each iteration
     while True:
         kkt = S.kkt(pt, ye, yi, z)
         if best is None or kkt.error < best["kkt"].error or not np.isfinite(best["kkt"].error):
             best = {"pt": pt, "ye": ye, "yi": yi, "z": z, "kkt": kkt, "k": k}
+        if retries == 0:
+            progress.append((best["kkt"].error, pt.f))
         if retries == 0:
             h = {
                 "iter": k,
@@ -1507,6 +1518,22 @@ def solve(
             return finish(
                 Status.MAX_ITERATIONS, f"({o.max_iter} iterations).", k, pt, ye, yi, z, kkt, True
             )
+        w = o.stall_iterations
+        if w and len(progress) > w:
+            (e_then, f_then), (e_now, f_now) = progress[-1 - w], progress[-1]
+            if e_now > 0.5 * e_then and abs(f_now - f_then) <= 1e-10 * max(1.0, abs(f_now)):
+                return finish(
+                    Status.STALLED,
+                    f"(iterations {k - w} to {k}: best KKT error {e_now:.3e}, objective "
+                    f"change {abs(f_now - f_then):.1e}).",
+                    k,
+                    pt,
+                    ye,
+                    yi,
+                    z,
+                    kkt,
+                    True,
+                )
         if S.remaining() <= 0:
             return finish(
                 Status.TIME_LIMIT,
