@@ -256,3 +256,45 @@ def test_new_parameter_values_do_not_recompile(rigid):
     _, c4 = cn.constraints(x, tr.default_params(p=4.0))
     _, c20 = cn.constraints(x, tr.default_params(p=20.0))
     assert np.max(np.abs(c4 - c20)) > 1e-3
+
+
+@pytest.mark.parametrize("which", ["rigid", "bendable"])
+def test_switched_off_pairs_pin_their_auxiliaries(which, request):
+    """active = 0 turns a pair's rows into v - v_ref = 0, lam - lam_ref = 0 and the
+    constant inequality 1; the other pairs' rows and the kinematics are unchanged, and
+    the compiled sparse Jacobian is still exact (finite differences)."""
+    tr, prm, cn = request.getfixturevalue(which)
+    rng = np.random.default_rng(21)
+    x = _random_x(tr, rng, scale=0.2)
+    u = tr.unpack(x)
+    N, M = tr.n_nodes, tr.n_obs
+    v_ref = np.asarray(u["v"]) + 0.1 * rng.standard_normal((N, M, 3))
+    lam_ref = np.asarray(u["lam"]) + 0.05
+    active = np.ones((N, M))
+    active[::2] = 0.0
+    off = active == 0
+    p = float(prm["p_robot"])
+    on_prm = tr.default_params(p=p, v_ref=v_ref)
+    off_prm = tr.default_params(p=p, v_ref=v_ref, active=active, lam_ref=lam_ref)
+    ce_on, ci_on = cn.constraints(x, on_prm)
+    ce, ci = cn.constraints(x, off_prm)
+    k = tr.n_col_ineq
+    col, col_on = ce[2 * N :].reshape(N, M, 4), ce_on[2 * N :].reshape(N, M, 4)
+    np.testing.assert_allclose(ce[: 2 * N], ce_on[: 2 * N], atol=1e-15)
+    np.testing.assert_allclose(col[off][:, :3], (np.asarray(u["v"]) - v_ref)[off], atol=1e-15)
+    np.testing.assert_allclose(col[off][:, 3], (np.asarray(u["lam"]) - lam_ref)[off], atol=1e-15)
+    np.testing.assert_allclose(col[~off], col_on[~off], atol=1e-15)
+    cin, cin_on = ci[: N * M * k].reshape(N, M, k), ci_on[: N * M * k].reshape(N, M, k)
+    assert np.all(cin[off] == 1.0)
+    np.testing.assert_allclose(cin[~off], cin_on[~off], atol=1e-15)
+    assert np.max(np.abs(col[off] - col_on[off])) > 1e-3  # the switch really acts
+    Je, Ji = cn.jacobians(x, off_prm)
+    h = 1e-6
+    for _ in range(3):
+        d = rng.standard_normal(x.size)
+        ce_p, ci_p = cn.constraints(x + h * d, off_prm)
+        ce_m, ci_m = cn.constraints(x - h * d, off_prm)
+        np.testing.assert_allclose(Je @ d, (ce_p - ce_m) / (2 * h), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(Ji @ d, (ci_p - ci_m) / (2 * h), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="active"):
+        tr.default_params(p=p, active=active)

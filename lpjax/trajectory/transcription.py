@@ -337,7 +337,12 @@ class Transcription:
 
     # ------------------------------------------------------------------ params
     def default_params(
-        self, p: float | None = None, margin: Any = 0.0, v_ref: Any = None
+        self,
+        p: float | None = None,
+        margin: Any = 0.0,
+        v_ref: Any = None,
+        active: Any = None,
+        lam_ref: Any = None,
     ) -> dict[str, Any]:
         """Traced parameters: exponents (robot, obstacles), margins (N, M), weights.
 
@@ -345,12 +350,21 @@ class Transcription:
         continuation stage); ``None`` uses the scenario's own p. ``v_ref`` (N, M, 3)
         switches on the proximal term ``planner.proximal_weight / N * sum |v - v_ref|^2``
         on the auxiliary closest points (off when ``None``).
+
+        ``active`` (N, M) of 0/1 (default all 1) switches collision pairs off: an
+        inactive pair's equality rows become ``v - v_ref = 0`` and (multiplier form)
+        ``lam - lam_ref = 0`` (the paper form's surface row becomes ``0 = 0``), its
+        inequality rows the constant 1. The NLP's structure (and compilation) is the
+        same; the caller is responsible for safety of inactive pairs (the planner
+        switches off only pairs far from contact and checks them after every solve).
         """
         rob = self.scenario.robot.shape
         pr = float(rob.p if p is None else min(p, rob.p))
         po = np.array(
             [2.0 if o["exact"] else (o["p"] if p is None else min(p, o["p"])) for o in self._obs]
         )
+        if active is not None and v_ref is None:
+            raise ValueError("active: needs v_ref (the pinned closest points of inactive pairs)")
         cost = self.scenario.cost
         return {
             "p_robot": np.asarray(pr),
@@ -373,6 +387,16 @@ class Transcription:
                 np.zeros((self.n_nodes, self.n_obs, 3))
                 if v_ref is None
                 else np.asarray(v_ref, dtype=np.float64).reshape(self.n_nodes, self.n_obs, 3)
+            ),
+            "active": (
+                np.ones((self.n_nodes, self.n_obs))
+                if active is None
+                else np.asarray(active, dtype=np.float64).reshape(self.n_nodes, self.n_obs)
+            ),
+            "lam_ref": (
+                np.ones((self.n_nodes, self.n_obs))
+                if lam_ref is None
+                else np.asarray(lam_ref, dtype=np.float64).reshape(self.n_nodes, self.n_obs)
             ),
         }
 
@@ -489,8 +513,19 @@ class Transcription:
             e, i = jax.vmap(kern)(
                 nodes["pos"], qn, nodes["kappa"], u["v"][:, j], lam, prm["margin"][:, j]
             )
-            eqs.append(e)
-            ins.append(i)
+            # switched-off pairs (see default_params): the auxiliaries are pinned
+            a = jnp.asarray(prm["active"], dtype=jnp.float64)[:, j, None]
+            last = (
+                lam - jnp.asarray(prm["lam_ref"], dtype=jnp.float64)[:, j]
+                if u["lam"] is not None
+                else jnp.zeros(self.n_nodes)
+            )
+            pinned = jnp.concatenate(
+                [u["v"][:, j] - jnp.asarray(prm["v_ref"], dtype=jnp.float64)[:, j], last[:, None]],
+                axis=1,
+            )
+            eqs.append(a * e + (1.0 - a) * pinned)
+            ins.append(a * i + (1.0 - a))
         return jnp.stack(eqs, axis=1), jnp.stack(ins, axis=1)
 
     def _kinematics(self, nodes: dict[str, Array]) -> Array:
