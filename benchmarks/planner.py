@@ -49,13 +49,18 @@ def emit(**rec: Any) -> None:
 
 
 def ladder(pl: Planner, x0: np.ndarray, solver: str) -> dict[str, Any]:
-    """Solve the continuation stages from x0; returns times, iterations, status."""
+    """Solve the continuation stages from x0 as lpjax.plan does (pairs switched off
+    far from contact, fresh closest points per stage, re-solves); returns the NLP
+    solve times, iterations, status (the clearance calls between solves are not
+    counted: they are the same for both solvers)."""
     x, y = x0, None
     secs, its, status, f = 0.0, 0, "solved", float("nan")
     for p in pl.schedule:
-        r = pl.solve_stage(x, p, y0=y, solver=solver)
-        secs += r.solve_seconds
-        its += r.iterations
+        x = pl.prepare_stage(x, p, fresh=y is not None)
+        solves = pl.run_stage(x, p, y0=y, solver=solver)
+        secs += sum(r.solve_seconds for r, _ in solves)
+        its += sum(r.iterations for r, _ in solves)
+        r = solves[-1][0]
         f = r.f
         if not r.success:
             status = r.status.value

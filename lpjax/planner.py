@@ -26,6 +26,22 @@ The pipeline (the paper's section VII done as a library, DESIGN.md item 9):
    The term removes that flatness; it does not touch the safety constraints (they hold
    exactly at every solution), only the optimality of the path, by about 1e-3
    relative (measured: the benchmark compares with the unregularised optimum).
+   It can also leave a stage without a KKT point: where the closest-point equations
+   determine ``v`` uniquely but with a singular Jacobian (two flat face centres facing
+   each other, or a far obstacle), the term's gradient ``v - v_ref`` cannot be
+   balanced by any multiplier. The SQP then stalls (status ``stalled``: the primal
+   point converged, the dual residual sits on those ``v`` components), or creeps
+   (linear convergence while ``v`` slides along a flat face against the term's pull).
+   A solve that ends stalled, after :data:`RESOLVE_ITERATIONS` iterations or in a
+   line-search failure is therefore solved again from its best iterate with the term
+   re-centred there, where its gradient vanishes (a proximal-point step), at most
+   :data:`MAX_RESOLVES` times per stage (the last solve gets the rest of
+   ``planner.max_iterations``).
+
+   Pairs far from contact are switched off (:meth:`Planner.prepare_stage`): their
+   closest-point equations are often the degenerate ones, and they constrain the
+   path's orientation without protecting anything. Pairs that come close during a
+   solve are switched on again and the stage re-solved (:meth:`Planner.wake_pairs`).
 4. **Safety between the nodes**: :func:`lpjax.collision.clearance.clearance` at
    ``dense_samples`` points in every interval between nodes. Where a sample is unsafe
    (clearance < 1, or its Newton solve did not converge twice) the planner inserts a
@@ -44,7 +60,8 @@ driven); for the bendable one the node time scales are NLP unknowns
 
 Status strings: ``solved``, ``max_iterations``, ``infeasible``, ``qp_failure``,
 ``non_finite``, ``time_limit``, ``unsafe`` (converged, but the dense check failed after
-all refinements), ``line_search_failure``, ``solver_failure``.
+all refinements), ``line_search_failure``, ``stalled`` (the SQP stopped making progress,
+also after re-centring), ``solver_failure``.
 
 ``infeasible`` has two sources. Before anything is solved, :mod:`lpjax.reachability`
 tries to prove that the goal is sealed off from the start (the robot's inscribed ball
@@ -61,6 +78,7 @@ import dataclasses
 import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -109,8 +127,35 @@ _STATUS = {
     Status.NON_FINITE: "non_finite",
     Status.TIME_LIMIT: "time_limit",
     Status.LINE_SEARCH_FAILURE: "line_search_failure",
+    Status.STALLED: "stalled",
     Status.SOLVER_FAILURE: "solver_failure",
 }
+
+#: Re-solves allowed per stage (proximal term re-centred, or pairs switched back on;
+#: see :func:`plan`).
+MAX_RESOLVES = 3
+
+#: SQP iterations of one solve before the proximal term is re-centred (a solve that
+#: has not converged by then creeps: see :func:`plan`); ``planner.max_iterations``
+#: bounds the stage's iterations over all its solves.
+RESOLVE_ITERATIONS = 150
+
+#: A collision pair (node, obstacle) is in the NLP only while the clearance of some
+#: dense sample between the node's neighbours is below this; the others are
+#: switched off (see :meth:`Planner.prepare_stage`).
+ACTIVE_CLEARANCE = 1.5
+
+#: After a solve, a switched-off pair whose clearance fell below this is switched on
+#: again and the stage re-solved.
+WAKE_CLEARANCE = 1.25
+
+# Failures after which a stage is re-solved with the proximal term re-centred.
+_RECENTRE = (
+    Status.STALLED,
+    Status.MAX_ITERATIONS,
+    Status.LINE_SEARCH_FAILURE,
+    Status.SOLVER_FAILURE,
+)
 
 
 # ----------------------------------------------------------------------------- results
@@ -385,6 +430,8 @@ class Planner:
         self.compiled: CompiledNLP | None = None
         self.compile_seconds = 0.0
         self.clearance_seconds = 0.0
+        #: collision pairs (N, M) in the NLP (None: all); see :meth:`prepare_stage`
+        self.active: np.ndarray | None = None
 
     # ------------------------------------------------------------------ description
     @property
@@ -458,13 +505,92 @@ class Planner:
         x0 = tr.pack(best, V, L if tr.layout.has_lambda else None, s=s0)
         return x0, info
 
+    def _node_clearance(self, x: np.ndarray, p: float) -> tuple[dict[str, Any], np.ndarray]:
+        """Dense clearance along ``x``'s path, and per node the smallest value over the
+        dense samples between its two neighbours (N, M)."""
+        tr = self.transcription
+        tau = self.dense_tau()
+        cl = self.clearance_at(tr.guess_from_x(x), tau, p)
+        val = np.where(cl["converged"], cl["value"], 0.0)  # unconverged: keep the pair
+        t = tr.tau
+        lo = np.searchsorted(tau, t[np.maximum(np.arange(t.size) - 1, 0)], side="left")
+        hi = np.searchsorted(tau, t[np.minimum(np.arange(t.size) + 1, t.size - 1)], "right")
+        near = np.stack([val[a:b].min(axis=0) for a, b in zip(lo, hi, strict=True)])
+        return cl, near
+
+    def fresh_closest_points(
+        self, x: np.ndarray, p: float, cl: dict[str, Any] | None = None
+    ) -> np.ndarray:
+        """``x`` with its closest points (and multipliers) re-solved at exponent ``p``.
+
+        The previous stage's auxiliaries satisfy the closest-point equations of the
+        previous exponent, not of ``p``: started from them, a stage begins with
+        equality residuals of order 0.1-1 (the body changed shape) and the SQP's first
+        steps can wander far from the path. :func:`lpjax.collision.clearance` gives
+        the closest points of the new models (the path is kept). ``cl``: the dense
+        clearance of this path at ``p``, if already computed.
+        """
+        tr = self.transcription
+        g = tr.guess_from_x(x)
+        nodes = self.node_index()
+        if cl is None:
+            cl = self.clearance_at(g, self.dense_tau(), p)
+        V, L = closest_points(
+            tr, g, p, {"point": cl["point"][nodes], "multiplier": cl["multiplier"][nodes]}
+        )
+        sl = tr.layout.slices
+        out = np.array(x, dtype=np.float64, copy=True)
+        out[sl["v"]] = V.reshape(-1)
+        if tr.layout.has_lambda:
+            out[sl["lam"]] = L.reshape(-1)
+        return out
+
+    def prepare_stage(self, x: np.ndarray, p: float, fresh: bool = True) -> np.ndarray:
+        r"""Choose the collision pairs of the next solve; returns its starting point.
+
+        A pair (node i, obstacle j) is kept when some dense sample between nodes
+        i - 1 and i + 1 has clearance below :data:`ACTIVE_CLEARANCE` (or its clearance
+        solve did not converge); the others are switched off
+        (``Transcription.default_params(active=...)``: their auxiliaries are pinned).
+        Far pairs matter for safety only if the path moves a long way towards them,
+        which :meth:`wake_pairs` checks after every solve, and the dense check at the
+        end covers every pair anyway. Far pairs are not harmless in the NLP: where
+        the closest point sits on a flat face centre of an Lp body (p > 2) the
+        closest-point equations have a singular Jacobian in ``v`` and turn into
+        spurious constraints on the robot's orientation, on which the SQP creeps.
+        With ``fresh`` the closest points are re-solved at ``p``
+        (:meth:`fresh_closest_points`).
+        """
+        cl, near = self._node_clearance(x, p)
+        self.active = near < ACTIVE_CLEARANCE
+        return self.fresh_closest_points(x, p, cl) if fresh else x
+
+    def wake_pairs(self, x: np.ndarray, p: float) -> int:
+        """Switch on the pairs whose clearance fell below :data:`WAKE_CLEARANCE` along
+        the solved path ``x``; returns how many (0: nothing to re-solve)."""
+        if self.active is None or np.all(self.active):
+            return 0
+        _, near = self._node_clearance(x, p)
+        wake = ~self.active & (near < WAKE_CLEARANCE)
+        self.active = self.active | wake
+        return int(np.sum(wake))
+
     def stage_params(self, x: np.ndarray, p: float, margin: Any = None) -> dict[str, Any]:
         """The traced parameters of a solve started at ``x``: exponent, margins, and the
         proximal term centred at ``x``'s closest points."""
         tr = self.transcription
         m = self.scenario.planner.safety_margin if margin is None else margin
-        v = np.asarray(tr.unpack(np.asarray(x, dtype=np.float64))["v"])
-        return tr.default_params(p=p, margin=m, v_ref=v)
+        u = tr.unpack(np.asarray(x, dtype=np.float64))
+        act = self.active
+        if act is not None and act.shape != (tr.n_nodes, tr.n_obs):  # nodes inserted
+            act = None
+        return tr.default_params(
+            p=p,
+            margin=m,
+            v_ref=np.asarray(u["v"]),
+            active=None if act is None else act.astype(np.float64),
+            lam_ref=None if u["lam"] is None else np.asarray(u["lam"]),
+        )
 
     def solve_stage(
         self,
@@ -503,6 +629,79 @@ class Planner:
             )
             return solve_ipopt(cn, x, prm, iopts, y0=y0)
         raise ValueError(f"solver: expected 'sqp' or 'ipopt', got {solver!r}")
+
+    def run_stage(
+        self,
+        x: np.ndarray,
+        p: float,
+        *,
+        y0: Any = None,
+        margin: Any = None,
+        solver: str = "sqp",
+        verbose: bool = False,
+        remaining: Callable[[], float] = lambda: math.inf,
+        log: Callable[..., None] | None = None,
+    ) -> list[tuple[SolveResult, dict[str, Any]]]:
+        """One continuation stage: :meth:`solve_stage`, then the re-solves of :func:`plan`.
+
+        After a solve, switched-off pairs that came close are switched on and the
+        stage re-solved from the fresh closest points (:meth:`wake_pairs`); a solve
+        that stalled, hit :data:`RESOLVE_ITERATIONS` or failed its line search is
+        re-solved from its best iterate with the proximal term re-centred there. At
+        most :data:`MAX_RESOLVES` re-solves, ``planner.max_iterations`` iterations
+        in all. ``remaining()`` gives the seconds left. Returns every solve with a
+        record ``{"resolve": k, "active_pairs": int | None, "note": str | None}``
+        (the note says why the next solve followed).
+        """
+        spec = self.scenario.planner
+        say = log if log is not None else (lambda *a, **k: None)
+        out: list[tuple[SolveResult, dict[str, Any]]] = []
+        its = 0
+        y = y0
+        for k in range(MAX_RESOLVES + 1):
+            cap = int(spec.max_iterations) - its
+            if k < MAX_RESOLVES:
+                cap = min(cap, RESOLVE_ITERATIONS)
+            r = self.solve_stage(
+                x,
+                p,
+                y0=y,
+                margin=margin,
+                solver=solver,
+                verbose=verbose,
+                time_limit=remaining(),
+                max_iter=cap,
+            )
+            its += r.iterations
+            rec: dict[str, Any] = {
+                "resolve": k,
+                "active_pairs": None if self.active is None else int(np.sum(self.active)),
+                "note": None,
+            }
+            out.append((r, rec))
+            if k == MAX_RESOLVES or remaining() <= 0 or its >= int(spec.max_iterations):
+                break
+            woke = self.wake_pairs(r.x, p) if np.isfinite(r.kkt.error) else 0
+            st = _STATUS.get(r.status, r.status.value)
+            if woke:
+                rec["note"] = f"p = {p:g}: {woke} collision pairs switched on again"
+                say(
+                    f"  {woke} switched-off collision pairs came within clearance "
+                    f"{WAKE_CLEARANCE:g}: switched on, re-solving p = {p:g}"
+                )
+                x, y = self.fresh_closest_points(r.x, p), r
+                continue
+            if r.success or r.status not in _RECENTRE or not np.isfinite(r.kkt.error):
+                break
+            rec["note"] = (
+                f"p = {p:g}: {st} at KKT error {r.kkt.error:.2e}; proximal term re-centred"
+            )
+            say(
+                f"  {st} at KKT error {r.kkt.error:.2e}: re-centring the proximal term at the "
+                f"best iterate, re-solving p = {p:g}"
+            )
+            x, y = r.x, r
+        return out
 
     # ------------------------------------------------------------------ dense check
     def node_index(self) -> np.ndarray:
@@ -661,6 +860,7 @@ class Planner:
         y2 = None if y is None else _carry_multipliers(tr, tr2, old, y)
         self.transcription = tr2
         self.compiled = None
+        self.active = None  # re-chosen by prepare_stage for the new nodes
         return x2, m2, len(new_tau), y2
 
     # ------------------------------------------------------------------ results
@@ -669,10 +869,16 @@ class Planner:
         u = tr.unpack(jnp.asarray(x))
         nodes = tr.node_states(u)
         qn = np.asarray(nodes["q"]) / np.linalg.norm(np.asarray(nodes["q"]), axis=1)[:, None]
-        V = np.asarray(u["v"])
+        V = np.array(u["v"])
         pr = jnp.asarray(min(p, self.scenario.robot.shape.p))
         g = tr.guess_from_x(x)
         cl = self.clearance_at(g, tr.tau, p)
+        off = None
+        if self.active is not None and self.active.shape == V.shape[:2]:
+            # switched-off pairs carry pinned (stale) auxiliaries: report the closest
+            # points of the final path from the clearance solver instead
+            off = ~self.active
+            V[off] = np.asarray(cl["point"])[off]
         nr = np.zeros_like(V)
         no = np.zeros_like(V)
         lam = np.zeros(V.shape[:2])
@@ -689,7 +895,9 @@ class Planner:
                 gr = np.asarray(pose.rotate_inverse(jnp.asarray(go)))
                 lam[i, j] = -float(gr @ gf) / max(float(gf @ gf), 1e-300)
         if u["lam"] is not None:
-            lam = np.asarray(u["lam"])
+            lam = np.array(u["lam"])
+            if off is not None:
+                lam[off] = np.asarray(cl["multiplier"])[off]
         return CollocationData(
             t=tr.tau * tf,
             closest_points=V,
@@ -971,25 +1179,47 @@ def plan(
     t_hist = 0.0
     stage_k = 0
     failed = False
-    for p_k in pl_.schedule:
-        log(f"  stage {stage_k}: p = {p_k:g}")
-        r = pl_.solve_stage(
-            x, p_k, y0=y, margin=margin, solver=solver, verbose=verbose, time_limit=remaining()
+
+    def run_stage(x: np.ndarray, p: float, y: Any, margin: np.ndarray, **extra: Any) -> Any:
+        """One stage (its solve and re-solves, :meth:`Planner.run_stage`), logged."""
+        nonlocal iters, t_hist, stage_k
+        solves = pl_.run_stage(
+            x,
+            p,
+            y0=y,
+            margin=margin,
+            solver=solver,
+            verbose=verbose,
+            remaining=remaining,
+            log=log,
         )
-        history += _history_rows(r, stage_k, p_k, iters, t_hist)
-        iters += r.iterations
-        t_hist += r.solve_seconds
-        stages.append(
-            {
-                "p": p_k,
+        for r, rec in solves:
+            history.extend(_history_rows(r, stage_k, p, iters, t_hist))
+            iters += r.iterations
+            t_hist += r.solve_seconds
+            row = {
+                "p": p,
                 "status": _STATUS.get(r.status, r.status.value),
                 "iterations": r.iterations,
                 "seconds": r.solve_seconds,
                 "objective": r.f,
+                **extra,
             }
-        )
+            if rec["resolve"]:
+                row["resolve"] = rec["resolve"]
+            row["active_pairs"] = rec["active_pairs"]
+            stages.append(row)
+            stage_k += 1
+            if rec["note"]:
+                notes.append(rec["note"])
+        return solves[-1][0]
+
+    for p_k in pl_.schedule:
+        log(f"  stage {stage_k}: p = {p_k:g}")
+        # active pairs; for a later stage also the closest points of the new models
+        x = pl_.prepare_stage(x, p_k, fresh=y is not None)
+        r = run_stage(x, p_k, y, margin)
         res = r
-        stage_k += 1
         if not r.success:
             failed = True
             break
@@ -1031,30 +1261,8 @@ def plan(
                 f"samples; {what}; re-solving"
             )
             notes.append(f"refinement {k + 1}: dense min clearance {dense_min:.6f}, {what}")
-            r = pl_.solve_stage(
-                x,
-                p_last,
-                y0=y,
-                margin=margin,
-                solver=solver,
-                verbose=verbose,
-                time_limit=remaining(),
-            )
-            history += _history_rows(r, stage_k, p_last, iters, t_hist)
-            iters += r.iterations
-            t_hist += r.solve_seconds
-            stages.append(
-                {
-                    "p": p_last,
-                    "status": _STATUS.get(r.status, r.status.value),
-                    "iterations": r.iterations,
-                    "seconds": r.solve_seconds,
-                    "objective": r.f,
-                    "refinement": k + 1,
-                    "nodes": pl_.transcription.n_nodes,
-                }
-            )
-            stage_k += 1
+            x = pl_.prepare_stage(x, p_last, fresh=False)
+            r = run_stage(x, p_last, y, margin, refinement=k + 1, nodes=pl_.transcription.n_nodes)
             res = r
             if not r.success:
                 failed = True

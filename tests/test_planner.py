@@ -166,6 +166,37 @@ def test_rigid_real_boxes_do_not_collide(rigid):
     assert dist.min() > 0.0, dist.min()
 
 
+def test_far_collision_pairs_are_switched_off_and_woken_when_close(rigid):
+    """Pairs far from contact leave the NLP; a pair that comes close is switched on."""
+    from lpjax.planner import ACTIVE_CLEARANCE, WAKE_CLEARANCE, Planner
+
+    M = len(rigid.scenario.obstacles)
+    n0 = rigid.scenario.planner.collocation
+    on = [(s["active_pairs"], s.get("nodes", n0) * M) for s in rigid.stages]
+    assert all(0 < a < n for a, n in on), on  # some pairs off, some on, every solve
+    co = rigid.collocation
+    pl = Planner(
+        rigid.scenario,
+        collocation=co.closest_points.shape[0],
+        control_points=rigid.controls.position.shape[0],
+    )
+    tr = pl.transcription
+    x = tr.pack(rigid.controls, co.closest_points, co.multipliers)
+    p = pl.schedule[-1]
+    x2 = pl.prepare_stage(x, p, fresh=False)
+    np.testing.assert_array_equal(x2, x)
+    _, near = pl._node_clearance(x, p)
+    np.testing.assert_array_equal(pl.active, near < ACTIVE_CLEARANCE)
+    assert pl.active.any() and not pl.active.all()
+    pl.active = np.zeros_like(pl.active)  # all off: the close ones must wake
+    woke = pl.wake_pairs(x, p)
+    assert woke == int(np.sum(near < WAKE_CLEARANCE)) > 0
+    np.testing.assert_array_equal(pl.active, near < WAKE_CLEARANCE)
+    assert pl.wake_pairs(x, p) == 0  # nothing left to wake
+    prm = pl.stage_params(x, p)
+    np.testing.assert_array_equal(prm["active"], pl.active.astype(float))
+
+
 def test_rigid_controls_within_the_paper_bounds(rigid):
     tr = rigid.trajectory
     assert np.all(np.abs(tr.speed) <= 30.0 * (1 + 1e-9))
@@ -218,6 +249,9 @@ def test_rigid_collocation_data_consistent(rigid):
         np.linalg.norm(c.normals_robot, axis=-1) * np.linalg.norm(c.normals_obstacle, axis=-1)
     )
     assert np.all(cos[act] < -0.999)
+    # and every reported closest point is one of the final path, also for the pairs
+    # the planner switched off (their NLP auxiliaries were pinned, not solved)
+    assert np.all(cos < -0.999), cos.max()
 
 
 def test_result_json_and_atomic_save(rigid, tmp_path):

@@ -14,22 +14,19 @@ from lpjax.scenarios import load_scenario
 
 
 def _gap(reason):
-    return pytest.mark.xfail(strict=True, reason=f"planner gap, measured 2026-12-13: {reason}")
+    return pytest.mark.xfail(strict=True, reason=f"planner gap: {reason}")
 
 
 SCENARIOS = [
-    pytest.param(
-        "cluttered-room",
-        marks=_gap("the SQP stalls at p = 4 (1000 iterations, best KKT error 1.3e-5)"),
-    ),
+    "cluttered-room",
     "spheres-ellipsoids",
-    pytest.param(
-        "narrow-slot",
-        marks=_gap("the SQP creeps (767 iterations, KKT 1.4e-3) into the 600 s time limit"),
-    ),
+    "narrow-slot",
     pytest.param(
         "curved-passage",
-        marks=_gap("the bendable SQP hits the time limit at iteration 138 (KKT 1.2e-2)"),
+        marks=_gap(
+            "first stage (p = 10) still converging linearly after 356 iterations in 3 "
+            "solves (49 pairs switched back on, KKT error 1.3e-3 when stopped; 2026-12-14)"
+        ),
     ),
 ]
 
