@@ -432,6 +432,7 @@ class Planner:
         self.clearance_seconds = 0.0
         #: collision pairs (N, M) in the NLP (None: all); see :meth:`prepare_stage`
         self.active: np.ndarray | None = None
+        self._raised_nodes: set[float] = set()  # tau of nodes whose margins refine raised
 
     # ------------------------------------------------------------------ description
     @property
@@ -801,10 +802,12 @@ class Planner:
 
         In every interval between nodes with an unsafe sample: if the deficit
         ``1 - clearance`` exceeds ``INSERT_DEFICIT`` (or a clearance solve did not
-        converge), a node is inserted at the worst sample (the path moves too much
-        between the nodes for margins to help: e.g. a fast rotation or bend); otherwise
-        the margins of the two bracketing nodes are raised by 1.5x the deficit (the
-        dip between nodes of a path sliding along a face). Insertion rebuilds the
+        converge), or a bracketing node already had its margins raised by an earlier
+        refinement (the re-solve moved the dip instead of removing it), a node is
+        inserted at the worst sample (the path moves too much between the nodes for
+        margins to help: e.g. a fast rotation or bend); otherwise the margins of the
+        two bracketing nodes are raised by 1.5x the deficit (the dip between nodes of
+        a path sliding along a face). Insertion rebuilds the
         transcription (same control points: the spline part of ``x`` is kept; new
         nodes get closest points from the clearance solver) and recompiles the NLP.
         """
@@ -818,7 +821,8 @@ class Planner:
         for k in np.unique(idx[np.any(bad, axis=1)]):
             in_k = idx == k
             d_k = deficit[in_k].max(axis=0)  # (M,)
-            if np.any(d_k > INSERT_DEFICIT) or not np.all(conv[in_k]):
+            again = bool(self._raised_nodes.intersection((float(t[k]), float(t[k + 1]))))
+            if np.any(d_k > INSERT_DEFICIT) or not np.all(conv[in_k]) or again:
                 worst = np.argmax(deficit[in_k].max(axis=1) + (~conv[in_k]).any(axis=1))
                 tk = float(dense_tau[in_k][worst])
                 if t[k] < tk < t[k + 1]:
@@ -826,6 +830,7 @@ class Planner:
                     continue
             for node in (k, k + 1):
                 need[node] = np.maximum(need[node], np.where(d_k > 0, 1.5 * d_k + 1e-3, 0.0))
+                self._raised_nodes.add(float(t[node]))
         margin = np.minimum(margin + need, 0.5)
         if not new_tau:
             return x, margin, 0, y

@@ -112,8 +112,8 @@ _STATUS_MESSAGES = {
     "their derivatives.",
     Status.TIME_LIMIT: "Wall-clock time limit reached before convergence.",
     Status.LINE_SEARCH_FAILURE: "The line search could not decrease the merit function.",
-    Status.STALLED: "The iterates stopped making progress: neither the objective nor the "
-    "KKT error changed over the stall window.",
+    Status.STALLED: "The iterates stopped making progress: over the stall window the "
+    "objective did not change and the KKT error did not drop tenfold.",
     Status.SOLVER_FAILURE: "The external NLP solver reported a failure.",
 }
 
