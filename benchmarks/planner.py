@@ -50,9 +50,9 @@ def emit(**rec: Any) -> None:
 
 def ladder(pl: Planner, x0: np.ndarray, solver: str) -> dict[str, Any]:
     """Solve the continuation stages from x0 as lpjax.plan does (pairs switched off
-    far from contact, fresh closest points per stage, re-solves); returns the NLP
-    solve times, iterations, status (the clearance calls between solves are not
-    counted: they are the same for both solvers)."""
+    far from contact, fresh closest points where pairs are switched on, re-solves);
+    returns the NLP solve times, iterations, status (the clearance calls between
+    solves are not counted: they are the same for both solvers)."""
     x, y = x0, None
     secs, its, status, f = 0.0, 0, "solved", float("nan")
     for p in pl.schedule:

@@ -520,7 +520,11 @@ class Planner:
         return cl, near
 
     def fresh_closest_points(
-        self, x: np.ndarray, p: float, cl: dict[str, Any] | None = None
+        self,
+        x: np.ndarray,
+        p: float,
+        cl: dict[str, Any] | None = None,
+        pairs: np.ndarray | None = None,
     ) -> np.ndarray:
         """``x`` with its closest points (and multipliers) re-solved at exponent ``p``.
 
@@ -529,7 +533,8 @@ class Planner:
         equality residuals of order 0.1-1 (the body changed shape) and the SQP's first
         steps can wander far from the path. :func:`lpjax.collision.clearance` gives
         the closest points of the new models (the path is kept). ``cl``: the dense
-        clearance of this path at ``p``, if already computed.
+        clearance of this path at ``p``, if already computed; ``pairs`` (N, M): replace
+        only these pairs (default all).
         """
         tr = self.transcription
         g = tr.guess_from_x(x)
@@ -541,6 +546,11 @@ class Planner:
         )
         sl = tr.layout.slices
         out = np.array(x, dtype=np.float64, copy=True)
+        u = tr.unpack(out)
+        if pairs is not None:
+            V = np.where(pairs[..., None], V, np.asarray(u["v"]))
+            if tr.layout.has_lambda:
+                L = np.where(pairs, L, np.asarray(u["lam"]))
         out[sl["v"]] = V.reshape(-1)
         if tr.layout.has_lambda:
             out[sl["lam"]] = L.reshape(-1)
@@ -559,22 +569,32 @@ class Planner:
         the closest point sits on a flat face centre of an Lp body (p > 2) the
         closest-point equations have a singular Jacobian in ``v`` and turn into
         spurious constraints on the robot's orientation, on which the SQP creeps.
-        With ``fresh`` the closest points are re-solved at ``p``
-        (:meth:`fresh_closest_points`).
+        With ``fresh`` the closest points of the pairs switched on now but off before
+        (their pinned auxiliaries are stale) are re-solved at ``p``
+        (:meth:`fresh_closest_points`); the others keep the ones the NLP tracked,
+        which start the stage closer to its solution than the clearance solver's
+        (measured on paper-bendable: 12 instead of 63 + 38 iterations at p = 13.5).
         """
+        before = self.active
         cl, near = self._node_clearance(x, p)
         self.active = near < ACTIVE_CLEARANCE
-        return self.fresh_closest_points(x, p, cl) if fresh else x
+        if not fresh or before is None or before.shape != self.active.shape:
+            return x
+        stale = self.active & ~before
+        return self.fresh_closest_points(x, p, cl, pairs=stale) if stale.any() else x
 
-    def wake_pairs(self, x: np.ndarray, p: float) -> int:
+    def wake_pairs(self, x: np.ndarray, p: float) -> tuple[int, np.ndarray]:
         """Switch on the pairs whose clearance fell below :data:`WAKE_CLEARANCE` along
-        the solved path ``x``; returns how many (0: nothing to re-solve)."""
+        the solved path ``x``. Returns how many (0: nothing to re-solve) and ``x`` with
+        fresh closest points for them (:meth:`fresh_closest_points`)."""
         if self.active is None or np.all(self.active):
-            return 0
-        _, near = self._node_clearance(x, p)
+            return 0, x
+        cl, near = self._node_clearance(x, p)
         wake = ~self.active & (near < WAKE_CLEARANCE)
+        if not wake.any():
+            return 0, x
         self.active = self.active | wake
-        return int(np.sum(wake))
+        return int(np.sum(wake)), self.fresh_closest_points(x, p, cl, pairs=wake)
 
     def stage_params(self, x: np.ndarray, p: float, margin: Any = None) -> dict[str, Any]:
         """The traced parameters of a solve started at ``x``: exponent, margins, and the
@@ -682,7 +702,7 @@ class Planner:
             out.append((r, rec))
             if k == MAX_RESOLVES or remaining() <= 0 or its >= int(spec.max_iterations):
                 break
-            woke = self.wake_pairs(r.x, p) if np.isfinite(r.kkt.error) else 0
+            woke, x_woke = self.wake_pairs(r.x, p) if np.isfinite(r.kkt.error) else (0, r.x)
             st = _STATUS.get(r.status, r.status.value)
             if woke:
                 rec["note"] = f"p = {p:g}: {woke} collision pairs switched on again"
@@ -690,7 +710,7 @@ class Planner:
                     f"  {woke} switched-off collision pairs came within clearance "
                     f"{WAKE_CLEARANCE:g}: switched on, re-solving p = {p:g}"
                 )
-                x, y = self.fresh_closest_points(r.x, p), r
+                x, y = x_woke, r
                 continue
             if r.success or r.status not in _RECENTRE or not np.isfinite(r.kkt.error):
                 break

@@ -189,10 +189,13 @@ def test_far_collision_pairs_are_switched_off_and_woken_when_close(rigid):
     np.testing.assert_array_equal(pl.active, near < ACTIVE_CLEARANCE)
     assert pl.active.any() and not pl.active.all()
     pl.active = np.zeros_like(pl.active)  # all off: the close ones must wake
-    woke = pl.wake_pairs(x, p)
+    woke, xw = pl.wake_pairs(x, p)
     assert woke == int(np.sum(near < WAKE_CLEARANCE)) > 0
     np.testing.assert_array_equal(pl.active, near < WAKE_CLEARANCE)
-    assert pl.wake_pairs(x, p) == 0  # nothing left to wake
+    # only the woken pairs got fresh closest points
+    vw, v0 = tr.unpack(xw)["v"], tr.unpack(x)["v"]
+    np.testing.assert_array_equal(np.asarray(vw)[~pl.active], np.asarray(v0)[~pl.active])
+    assert pl.wake_pairs(x, p)[0] == 0  # nothing left to wake
     prm = pl.stage_params(x, p)
     np.testing.assert_array_equal(prm["active"], pl.active.astype(float))
 
