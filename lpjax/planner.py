@@ -569,17 +569,23 @@ class Planner:
         the closest point sits on a flat face centre of an Lp body (p > 2) the
         closest-point equations have a singular Jacobian in ``v`` and turn into
         spurious constraints on the robot's orientation, on which the SQP creeps.
-        With ``fresh`` the closest points of the pairs switched on now but off before
-        (their pinned auxiliaries are stale) are re-solved at ``p``
-        (:meth:`fresh_closest_points`); the others keep the ones the NLP tracked,
-        which start the stage closer to its solution than the clearance solver's
-        (measured on paper-bendable: 12 instead of 63 + 38 iterations at p = 13.5).
+        With ``fresh`` closest points are re-solved at ``p``
+        (:meth:`fresh_closest_points`): for a rigid robot every pair's (the tracked
+        ones solve the previous p's equations; on narrow-slot the p = 14 stage then
+        took 6 iterations instead of creeping past 1000); for a bendable robot only
+        those of pairs switched on now but off before (their pinned auxiliaries are
+        stale), the others keep the ones the NLP tracked (on paper-bendable the
+        clearance solver's points cost 63 + 38 iterations at p = 13.5, the tracked
+        ones 12: for the non-convex bent body the global minimiser is not always the
+        stationary point the NLP followed).
         """
         before = self.active
         cl, near = self._node_clearance(x, p)
         self.active = near < ACTIVE_CLEARANCE
         if not fresh or before is None or before.shape != self.active.shape:
             return x
+        if not self.transcription.bendable:
+            return self.fresh_closest_points(x, p, cl)
         stale = self.active & ~before
         return self.fresh_closest_points(x, p, cl, pairs=stale) if stale.any() else x
 

@@ -190,11 +190,10 @@ class SQPOptions:
         osqp_settings: extra OSQP settings (e.g. ``{"rho": 0.1}``) [{}].
         s_max: IPOPT's multiplier scaling threshold [100.0].
         stall_iterations: stop with status STALLED when, over this many iterations,
-            the smallest KKT error seen has not dropped tenfold while the objective
-            changed by at most 1e-8 relative (an active-set cycle, or a point where
-            stationarity can be reached only very slowly or not at all, e.g. a
-            degenerate constraint Jacobian; a linear rate of 0.9 per iteration still
-            passes); 0 disables the test [25].
+            the smallest KKT error seen has not halved while the objective changed by
+            at most 1e-10 relative (an active-set cycle, or a point where stationarity
+            cannot be reached, e.g. a degenerate constraint Jacobian); 0 disables the
+            test [25].
     """
 
     max_iter: int = 200
@@ -1522,7 +1521,7 @@ def solve(
         w = o.stall_iterations
         if w and len(progress) > w:
             (e_then, f_then), (e_now, f_now) = progress[-1 - w], progress[-1]
-            if e_now > 0.1 * e_then and abs(f_now - f_then) <= 1e-8 * max(1.0, abs(f_now)):
+            if e_now > 0.5 * e_then and abs(f_now - f_then) <= 1e-10 * max(1.0, abs(f_now)):
                 return finish(
                     Status.STALLED,
                     f"(iterations {k - w} to {k}: best KKT error {e_now:.3e}, objective "
