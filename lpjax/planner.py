@@ -240,7 +240,10 @@ class PlanResult:
             step, alpha, qp_status, time``).
         formulation: a one-line description of the transcription.
         notes: remarks (bounds intersected, margins raised, ...).
-        stages: per-stage summaries (``p, status, iterations, seconds, objective``).
+        stages: one summary per NLP solve (``p, status, iterations, seconds,
+            objective, active_pairs``; ``resolve: k`` for the k-th re-solve of a
+            stage, ``refinement, nodes`` for the solves after a dense-check
+            refinement).
         solver: ``"sqp"`` or ``"ipopt"``.
         controls: the spline control points of the result (a warm start for
             ``plan(..., initial_guess=result.controls)``).
