@@ -185,19 +185,24 @@ def test_sparse_jacobians_equal_dense_and_patterns_cover_them(which, request):
         np.testing.assert_allclose(Ji.toarray(), ji, rtol=1e-12, atol=1e-12)
 
 
+def _check_jacobians_fd(cn, x, prm, d, h=1e-6):
+    """Sparse constraint Jacobians times ``d`` against central differences along ``d``."""
+    Je, Ji = cn.jacobians(x, prm)
+    ce_p, ci_p = cn.constraints(x + h * d, prm)
+    ce_m, ci_m = cn.constraints(x - h * d, prm)
+    np.testing.assert_allclose(Je @ d, (ce_p - ce_m) / (2 * h), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(Ji @ d, (ci_p - ci_m) / (2 * h), rtol=1e-6, atol=1e-6)
+
+
 @pytest.mark.parametrize("which", ["rigid", "bendable"])
 def test_jacobian_matches_finite_differences(which, request):
     tr, prm, cn = request.getfixturevalue(which)
     rng = np.random.default_rng(12)
     x = _random_x(tr, rng, scale=0.2)
-    Je, Ji = cn.jacobians(x, prm)
     h = 1e-6
     for _ in range(4):
         d = rng.standard_normal(x.size)
-        ce_p, ci_p = cn.constraints(x + h * d, prm)
-        ce_m, ci_m = cn.constraints(x - h * d, prm)
-        np.testing.assert_allclose(Je @ d, (ce_p - ce_m) / (2 * h), rtol=1e-6, atol=1e-6)
-        np.testing.assert_allclose(Ji @ d, (ci_p - ci_m) / (2 * h), rtol=1e-6, atol=1e-6)
+        _check_jacobians_fd(cn, x, prm, d, h)
         g = cn.gradient(x, prm)
         fd = (cn.objective(x + h * d, prm) - cn.objective(x - h * d, prm)) / (2 * h)
         assert g @ d == pytest.approx(fd, rel=1e-6, abs=1e-7)
@@ -288,13 +293,7 @@ def test_switched_off_pairs_pin_their_auxiliaries(which, request):
     assert np.all(cin[off] == 1.0)
     np.testing.assert_allclose(cin[~off], cin_on[~off], atol=1e-15)
     assert np.max(np.abs(col[off] - col_on[off])) > 1e-3  # the switch really acts
-    Je, Ji = cn.jacobians(x, off_prm)
-    h = 1e-6
     for _ in range(3):
-        d = rng.standard_normal(x.size)
-        ce_p, ci_p = cn.constraints(x + h * d, off_prm)
-        ce_m, ci_m = cn.constraints(x - h * d, off_prm)
-        np.testing.assert_allclose(Je @ d, (ce_p - ce_m) / (2 * h), rtol=1e-6, atol=1e-6)
-        np.testing.assert_allclose(Ji @ d, (ci_p - ci_m) / (2 * h), rtol=1e-6, atol=1e-6)
+        _check_jacobians_fd(cn, x, off_prm, rng.standard_normal(x.size))
     with pytest.raises(ValueError, match="active"):
         tr.default_params(p=p, active=active)
