@@ -75,6 +75,7 @@ constraint violation), which is not a proof.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
 import time
@@ -375,6 +376,22 @@ def _final_p(scenario: Scenario) -> float:
 
 
 # ----------------------------------------------------------------------------- planner
+def _memo_key(guess: SplineGuess, tau: Any, p: float, iterations: int | None) -> bytes:
+    """Exact key of a :meth:`Planner.clearance_at` call: a digest of its inputs' bytes."""
+    h = hashlib.blake2b(digest_size=20)
+    for a in (guess.position, guess.quaternion, guess.curvature, tau):
+        a = np.ascontiguousarray(np.asarray(a, dtype=np.float64))
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    h.update(repr((float(p), iterations)).encode())
+    return h.digest()
+
+
+def _copy_tree(d: dict[str, Any]) -> dict[str, Any]:
+    """Copy of a (nested) dict of arrays: memoised results are never shared."""
+    return {k: _copy_tree(v) if isinstance(v, dict) else np.copy(v) for k, v in d.items()}
+
+
 class Planner:
     """The planning pipeline, step by step (:func:`plan` runs all of it).
 
@@ -433,6 +450,7 @@ class Planner:
         self.compiled: CompiledNLP | None = None
         self.compile_seconds = 0.0
         self.clearance_seconds = 0.0
+        self._clearance_memo: tuple[Transcription, bytes, dict[str, Any]] | None = None
         #: collision pairs (N, M) in the NLP (None: all); see :meth:`prepare_stage`
         self.active: np.ndarray | None = None
         self._raised_nodes: set[float] = set()  # tau of nodes whose margins refine raised
@@ -755,7 +773,23 @@ class Planner:
         Samples whose Newton solve did not converge within the default iteration count
         (degenerate flat-on-flat contacts need more) are solved again with
         ``RETRY_ITERATIONS``; ``converged`` reports the final state.
+
+        The last result is memoised (keyed by the bytes of the path, ``tau``, ``p`` and
+        ``iterations``): after a stage, :meth:`wake_pairs` and the dense safety check
+        ask for the same path at the same exponent.
         """
+        tr = self.transcription  # the path's sampling depends on it (knots, degree)
+        key = _memo_key(guess, tau, p, iterations)
+        memo = self._clearance_memo
+        if memo is not None and memo[0] is tr and memo[1] == key:
+            return _copy_tree(memo[2])
+        out = self._clearance_at_uncached(guess, tau, p, iterations)
+        self._clearance_memo = (tr, key, _copy_tree(out))
+        return out
+
+    def _clearance_at_uncached(
+        self, guess: SplineGuess, tau: np.ndarray, p: float, iterations: int | None
+    ) -> dict[str, Any]:
         out = self._timed_clearance(guess, tau, p, iterations)
         if iterations is None and not np.all(out["converged"]):
             again = self._timed_clearance(guess, tau, p, RETRY_ITERATIONS)

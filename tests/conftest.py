@@ -5,8 +5,19 @@ test that imports only jax still runs in float64.
 """
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# One JAX persistent compilation cache for the whole run, shared by the xdist workers
+# and by the notebook kernels and CLI subprocesses they start (all inherit the
+# environment): several tests build the same paper-rigid NLP and clearance solvers,
+# whose XLA compilation is most of their time. An entry is keyed by the program's HLO,
+# the jax version and the compiler flags, so a hit runs the very program a miss would
+# compile. Set JAX_COMPILATION_CACHE_DIR to move it, or to "" to turn it off.
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR",
+    str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax-compilation-cache"),
+)
 
 import jax  # noqa: E402
 

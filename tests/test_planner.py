@@ -9,6 +9,7 @@ Each scenario is planned once per module (fixtures); the plans take most of this
 file's run time (compilation of the NLP derivatives and of the clearance solver).
 """
 
+import copy
 import dataclasses
 import json
 import math
@@ -366,3 +367,42 @@ def test_wall_clock_limit_is_honoured():
     # ... and the NLP stage that followed stopped at once
     assert len(r.stages) == 1 and r.stages[0]["status"] == "time_limit"
     assert sum(s["seconds"] for s in r.stages) < limit
+
+
+def test_clearance_memo_serves_only_identical_requests(monkeypatch):
+    """The dense clearance asked for twice (wake_pairs, then the dense check) is
+    computed once; any change of path, exponent or transcription recomputes it, and
+    callers never share (or corrupt) the memoised arrays."""
+    from lpjax.planner import Planner
+
+    pl = Planner(load_scenario("paper-rigid"))
+    calls = []
+
+    def fake(guess, tau, p, iterations):
+        calls.append(p)
+        k = np.asarray(tau).size
+        return {
+            "value": np.full((k, 1), 2.0 + p),
+            "converged": np.ones((k, 1), bool),
+            "point": np.zeros((k, 1, 3)),
+            "multiplier": np.ones((k, 1)),
+            "samples": {"position": np.zeros((k, 3))},
+        }
+
+    monkeypatch.setattr(pl, "_timed_clearance", fake)
+    g = pl.transcription.straight_line()
+    tau = pl.dense_tau()
+    a = pl.clearance_at(g, tau, 6.0)
+    a["value"][:] = -1.0  # a caller's in-place change must not leak into the memo
+    a["samples"]["position"][:] = 7.0
+    b = pl.clearance_at(g, tau, 6.0)
+    assert len(calls) == 1
+    assert (b["value"] == 8.0).all() and (b["samples"]["position"] == 0.0).all()
+    pl.clearance_at(g, tau, 8.0)  # another exponent
+    moved = dataclasses.replace(g, position=g.position + 1e-12)
+    pl.clearance_at(moved, tau, 8.0)  # a path that differs in the last bits
+    pl.clearance_at(moved, tau[:-1], 8.0)  # other samples
+    assert calls == [6.0, 8.0, 8.0, 8.0]
+    pl.transcription = copy.copy(pl.transcription)  # e.g. rebuilt by a node insertion
+    pl.clearance_at(moved, tau[:-1], 8.0)
+    assert len(calls) == 5

@@ -4,6 +4,7 @@ Oracles: closed-form kinematics of simple paths, dense ``jax.jacfwd`` / ``jax.he
 of the same functions, and central finite differences.
 """
 
+import functools
 import math
 
 import jax
@@ -158,16 +159,19 @@ def test_projection_form_sizes():
 
 
 # ----------------------------------------------------------------------------- sparsity
+@functools.cache
+def _dense_jacobian_fns(tr):
+    # jitted once per transcription: the eager, op-by-op jacfwd of the whole NLP is
+    # several times slower than compiling it
+    return jax.jit(jax.jacfwd(tr.c_eq)), jax.jit(jax.jacfwd(tr.c_in))
+
+
 def _dense_jacobians(tr, prm, x):
-    je = np.asarray(jax.jacfwd(tr.c_eq)(jnp.asarray(x), prm))
-    ji = np.asarray(jax.jacfwd(tr.c_in)(jnp.asarray(x), prm))
-    return je, ji
+    fe, fi = _dense_jacobian_fns(tr)
+    return np.asarray(fe(jnp.asarray(x), prm)), np.asarray(fi(jnp.asarray(x), prm))
 
 
-# The bendable variants of the two dense comparisons trace jax.jacfwd / jax.hessian of
-# the whole bent-robot NLP eagerly (~70 s each on 2 cores): run by `make test-slow`; the
-# bendable NLP's derivatives are still checked against finite differences below.
-DENSE = ["rigid", pytest.param("bendable", marks=pytest.mark.slow)]
+DENSE = ["rigid", "bendable"]
 
 
 @pytest.mark.parametrize("which", DENSE)
@@ -220,7 +224,7 @@ def test_hessian_matches_dense_and_finite_differences(which, request):
     def lag(x):
         return tr.objective(x, prm) - ye @ tr.c_eq(x, prm) - yi @ tr.c_in(x, prm)
 
-    Hd = np.asarray(jax.hessian(lag)(jnp.asarray(x)))
+    Hd = np.asarray(jax.jit(jax.hessian(lag))(jnp.asarray(x)))
     np.testing.assert_allclose(H, Hd, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(Hd).max()))
     assert not np.any((Hd != 0) & ~tr.hessian_pattern().toarray())
     grad = jax.jit(jax.grad(lag))
