@@ -24,8 +24,11 @@ SCENARIOS = [
     pytest.param(
         "curved-passage",
         marks=_gap(
-            "first stage (p = 10) still converging linearly after 356 iterations in 3 "
-            "solves (49 pairs switched back on, KKT error 1.3e-3 when stopped; 2026-12-14)"
+            "the SQP's first stage (p = 10) converges only linearly (alternating SOC "
+            "steps and 1/16-backtracked QP steps: 356 iterations in 3 solves, KKT error "
+            "1.3e-3 when stopped); IPOPT on the same NLP solves every stage (170, 25, 104, "
+            "246 iterations) and misses the dense check by 4e-4, so the SQP's merit line "
+            "search, not the NLP, is at fault (2026-12-14)"
         ),
     ),
 ]
