@@ -1121,6 +1121,14 @@ class _SQP:
         d = np.clip(res.x[:n], dl, du)
         return max(0.0, v0 - self._lin_viol(pt, d))
 
+    def update_prox(self, alpha: float) -> None:
+        """Adaptive proximal weight after a step of length ``alpha`` (see ``proximal``)."""
+        scale = self.h_scale
+        if alpha < 0.1:
+            self.prox = min(max(4.0 * self.prox, 1e-4 * scale), 1e2 * scale)
+        elif alpha == 1.0:
+            self.prox = self.prox / 4.0 if self.prox > 1e-8 * scale else 0.0
+
     # ------------------------------------------------------------------ line search
     def merit(self, f: float, ce: np.ndarray, ci: np.ndarray) -> float:
         if not (np.isfinite(f) and _finite(ce, ci)):
@@ -1662,11 +1670,7 @@ def solve(
                 "qp_iter": S.counts["qp_iter"],
             }
             if o.proximal and S.B is None:
-                scale = S.h_scale
-                if alpha < 0.1:
-                    S.prox = min(max(4.0 * S.prox, 1e-4 * scale), 1e2 * scale)
-                elif alpha == 1.0:
-                    S.prox = S.prox / 4.0 if S.prox > 1e-8 * scale else 0.0
+                S.update_prox(alpha)
             pt = new
             k += 1
             extra_delta = 0.0
