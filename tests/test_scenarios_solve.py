@@ -28,7 +28,8 @@ SCENARIOS = [
             "steps and 1/16-backtracked QP steps: 356 iterations in 3 solves, KKT error "
             "1.3e-3 when stopped); IPOPT on the same NLP solves every stage (170, 25, 104, "
             "246 iterations) and misses the dense check by 4e-4, so the SQP's merit line "
-            "search, not the NLP, is at fault (2026-12-14)"
+            "search, not the NLP, is at fault (2026-12-14; still failing with the warm "
+            "active-set QPs: the test ran 764 s)"
         ),
     ),
 ]

@@ -141,6 +141,7 @@ def test_hock_schittkowski_sqp(name, hessian):
         {"polish": False, "qp_eps_min": 1e-9},
         {"second_order_correction": False},
         {"ls_multipliers": False},
+        {"warm_active_set": False},
     ],
     ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()),
 )
@@ -159,6 +160,21 @@ def test_exact_hessian_converges_fast_on_hs71():
     assert r.status is Status.SOLVED and r.iterations <= 12
     err = [max(h["inf_pr"], h["inf_du"], h["compl"]) for h in r.history]
     assert err[-1] <= 10.0 * err[-2] ** 2  # quadratic end game, not a linear crawl
+
+
+@pytest.mark.parametrize("name", ["hs6", "hs7", "hs71"])
+def test_warm_active_set_replaces_osqp_near_the_solution(name):
+    """With ``warm_active_set`` the QPs of the local phase are solved on the previous
+    active set (no OSQP call) and the iterates reach the same optimum."""
+    nlp, x0, xs, fs = _HS[name]
+    on = solve(nlp, np.array(x0), options=SQPOptions(warm_active_set=True))
+    off = solve(nlp, np.array(x0), options=SQPOptions(warm_active_set=False))
+    for r in (on, off):
+        assert r.status is Status.SOLVED, r.message
+        np.testing.assert_allclose(r.x, xs, rtol=0, atol=_X_TOL.get(name, 1e-6))
+    assert on.info["warm_active_set"] >= 1
+    assert off.info["warm_active_set"] == 0
+    assert on.info["qp_iter"] < off.info["qp_iter"]  # fewer ADMM iterations in all
 
 
 @pytest.mark.parametrize("name", list(_HS))
