@@ -461,6 +461,15 @@ class _QP:
         self.warm_allowed = True
         self.n_active_set = 0
 
+    def _full_data(
+        self, px: np.ndarray, ax: np.ndarray, l: np.ndarray, u: np.ndarray
+    ) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray, np.ndarray]:
+        """(full symmetric P, A, l, u) with OSQP's infinities, for the exact refinement."""
+        P = sp.csc_matrix((px, self.p_ind, self.p_ptr), shape=(self.n, self.n))
+        P = sp.csc_matrix(P + sp.triu(P, k=1, format="csc").T)
+        A = sp.csc_matrix((ax, self.a_ind, self.a_ptr), shape=(self.m, self.n))
+        return P, A, np.maximum(l, -_OSQP_INF), np.minimum(u, _OSQP_INF)
+
     def solve(
         self,
         pvals: np.ndarray,
@@ -479,11 +488,7 @@ class _QP:
         ax = np.ascontiguousarray(avals[self.a_perm], dtype=np.float64)
         if self.warm_active_set and self.warm_allowed and warm and self.y_last is not None:
             # the previous QP's active set first: an exact, verified solution or None
-            P = sp.csc_matrix((px, self.p_ind, self.p_ptr), shape=(self.n, self.n))
-            P = sp.csc_matrix(P + sp.triu(P, k=1, format="csc").T)
-            A = sp.csc_matrix((ax, self.a_ind, self.a_ptr), shape=(self.m, self.n))
-            lc = np.maximum(l, -_OSQP_INF)
-            uc = np.minimum(u, _OSQP_INF)
+            P, A, lc, uc = self._full_data(px, ax, l, u)
             ref = _active_set_refine(P, q, A, lc, uc, np.zeros(self.n), self.y_last)
             # (large multipliers, a nearly inconsistent linearisation: left to OSQP, whose
             # status the caller turns into elastic mode or an infeasibility test)
@@ -531,11 +536,7 @@ class _QP:
         )
         usable = (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE, _OSQP_MAX_ITER)
         if sol.status in usable and polish and _finite(sol.x, sol.y):
-            P = sp.csc_matrix((px, self.p_ind, self.p_ptr), shape=(self.n, self.n))
-            P = sp.csc_matrix(P + sp.triu(P, k=1, format="csc").T)
-            A = sp.csc_matrix((ax, self.a_ind, self.a_ptr), shape=(self.m, self.n))
-            lc = np.maximum(l, -_OSQP_INF)
-            uc = np.minimum(u, _OSQP_INF)
+            P, A, lc, uc = self._full_data(px, ax, l, u)
             start = (sol.x, sol.y)
             zc = np.clip(A @ sol.x, lc, uc)
             margin = 1e-9 * (1.0 + float(np.max(np.abs(sol.y), initial=0.0)))
