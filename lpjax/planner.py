@@ -567,8 +567,8 @@ class Planner:
         )
         sl = tr.layout.slices
         out = np.array(x, dtype=np.float64, copy=True)
-        u = tr.unpack(out)
         if pairs is not None:
+            u = tr.unpack(out)
             V = np.where(pairs[..., None], V, np.asarray(u["v"]))
             if tr.layout.has_lambda:
                 L = np.where(pairs, L, np.asarray(u["lam"]))

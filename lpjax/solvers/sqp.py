@@ -456,9 +456,6 @@ class _QP:
         self.y_last: np.ndarray | None = None
         self.refine = True
         self.n_refined = 0
-        self.warm_active_set = False
-        self.warm_y_cap = math.inf
-        self.warm_allowed = True
         self.n_active_set = 0
 
     def _full_data(
@@ -483,16 +480,17 @@ class _QP:
         time_limit: float,
         polish: bool,
         warm: bool = True,
+        active_set_first: bool = False,
     ) -> _QPSol:
         px = np.ascontiguousarray(pvals[self.p_perm], dtype=np.float64)
         ax = np.ascontiguousarray(avals[self.a_perm], dtype=np.float64)
-        if self.warm_active_set and self.warm_allowed and warm and self.y_last is not None:
+        if active_set_first and warm and self.y_last is not None:
             # the previous QP's active set first: an exact, verified solution or None
             P, A, lc, uc = self._full_data(px, ax, l, u)
             ref = _active_set_refine(P, q, A, lc, uc, np.zeros(self.n), self.y_last)
             # (large multipliers, a nearly inconsistent linearisation: left to OSQP, whose
             # status the caller turns into elastic mode or an infeasibility test)
-            cap = self.warm_y_cap * max(1.0, float(np.max(np.abs(q), initial=0.0)))
+            cap = _WARM_MULTIPLIER_CAP * max(1.0, float(np.max(np.abs(q), initial=0.0)))
             if ref is not None and float(np.max(np.abs(ref[1]), initial=0.0)) <= cap:
                 self.n_active_set += 1
                 self.y_last = ref[1].copy()
@@ -586,6 +584,9 @@ class _Failure(Exception):
 #: Largest constraint violation (max norm) at which a QP is first tried on the previous
 #: QP's active set (``SQPOptions.warm_active_set``).
 _WARM_VIOLATION = 1e-2
+#: Largest multiplier (relative to max(1, |q|)) accepted from that solve: IPOPT's
+#: constr_mult_init_max; larger ones (a nearly inconsistent linearisation) go to OSQP.
+_WARM_MULTIPLIER_CAP = 1e3
 
 
 def _viol(ce: np.ndarray, ci: np.ndarray) -> float:
@@ -670,9 +671,6 @@ class _SQP:
         # normal QP: rows [eq; in; bounded vars]
         a_blocks = [(er, ec), (ir + me, ic), (np.arange(nb) + me + mi, self.bidx)]
         self.qp = _QP(n, me + mi + nb, [(self.h_r, self.h_c)], a_blocks, settings)
-        self.qp.warm_active_set = bool(opts.warm_active_set)
-        # multipliers beyond IPOPT's constr_mult_init_max (relative): leave it to OSQP
-        self.qp.warm_y_cap = 1e3
         self.nb = nb
         # elastic QP: variables [d, p (me), q (me), t (mi)], rows [eq; in; all vars; slacks]
         ns = 2 * me + mi
@@ -957,6 +955,7 @@ class _SQP:
         eps: float,
         polish: bool,
         what: str,
+        active_set_first: bool = False,
     ) -> _QPSol:
         rem = self.remaining()
         if rem <= 0:
@@ -972,6 +971,7 @@ class _SQP:
                 max_iter=self.o.qp_max_iter,
                 time_limit=min(rem, 1e10),
                 polish=polish,
+                active_set_first=active_set_first,
             )
             if sol.status == _OSQP_MAX_ITER:  # one retry, continuing from the ADMM state
                 sol = qp.solve(
@@ -1023,11 +1023,12 @@ class _SQP:
         # the warm active set only near feasibility (the local phase, where the active
         # set settles); far from it OSQP's statuses drive elastic mode and the
         # infeasibility test as before
-        self.qp.warm_allowed = (
-            float(np.max(np.abs(ce), initial=0.0)) <= _WARM_VIOLATION
+        first = (
+            self.o.warm_active_set
+            and float(np.max(np.abs(ce), initial=0.0)) <= _WARM_VIOLATION
             and float(np.max(-ci, initial=0.0)) <= _WARM_VIOLATION
         )
-        sol = self._run(self.qp, pvals, q, avals, lo, hi, eps, pol, "QP")
+        sol = self._run(self.qp, pvals, q, avals, lo, hi, eps, pol, "QP", first)
         self.counts["qp"] += 1
         if sol.status in _OSQP_PRIMAL_INFEASIBLE or sol.status == _OSQP_MAX_ITER:
             # infeasible, or so ill-conditioned (nearly inconsistent) that ADMM stalls:
