@@ -17,6 +17,12 @@ compile time measured separately with ``jax.jit(f).lower(...).compile()``):
 * ``safety_jacobian``: residuals + forward-mode Jacobians of the safety
   constraints (:func:`lpjax.collision.residuals_and_jacobian`), pairs/s;
 * ``verdict_agreement``: value > 1 vs coal's exact box verdict on 20 000 poses.
+
+``--devices N`` (N > 1) runs JAX on N CPU devices
+(``XLA_FLAGS=--xla_force_host_platform_device_count=N``, set before JAX starts)
+with the poses sharded across them: :func:`lpjax.collision.clearance` runs one
+loop per device, which is how it uses more than one core (XLA:CPU runs a loop on
+one core). Every record then carries ``"devices": N``; coal stays one Python loop.
 """
 
 from __future__ import annotations
@@ -28,9 +34,25 @@ import platform
 import sys
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+
+def _devices_from_argv(argv: list[str]) -> int:
+    for i, arg in enumerate(argv):
+        if arg == "--devices" and i + 1 < len(argv):
+            return int(argv[i + 1])
+        if arg.startswith("--devices="):
+            return int(arg.split("=", 1)[1])
+    return 1
+
+
+DEVICES = _devices_from_argv(sys.argv)
+if DEVICES > 1:  # before JAX starts: the flag is read once
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={DEVICES}"
+    )
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 
@@ -44,6 +66,7 @@ OBSTACLE_POSE = lpjax.Pose.from_axis_angle((1.0, 1.0, 0.0), np.pi / 4)
 
 def emit(**record):
     record.setdefault("machine", f"{platform.machine()} {os.cpu_count()} cpus")
+    record.setdefault("devices", jax.device_count())
     print(json.dumps(record), flush=True)
 
 
@@ -105,6 +128,13 @@ def bench_clearance(robot, name, batches, repeats, with_coal):
     for n in batches:
         rot, pos, quat = poses(n, seed=n)
         args = (jnp.asarray(pos), jnp.asarray(quat))
+        if jax.device_count() > 1 and n % jax.device_count() == 0:
+            from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+            mesh = Mesh(np.array(jax.devices()), ("pairs",))
+            args = tuple(
+                jax.device_put(x, NamedSharding(mesh, PartitionSpec("pairs"))) for x in args
+            )
         params = {"batch": n, "robot": type(robot).__name__, "p": 200.0}
         if isinstance(robot, lpjax.BentCuboid):
             params["curvature"] = float(robot.curvature)
@@ -215,6 +245,7 @@ def main():
     ap.add_argument("--max-batch", type=int, default=1_000_000)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--skip-bent", action="store_true")
+    ap.add_argument("--devices", type=int, default=1, help="CPU devices, poses sharded across them")
     a = ap.parse_args()
     batches = [n for n in (1_000, 10_000, 100_000, 1_000_000) if n <= a.max_batch]
     bench_clearance(lpjax.Cuboid((2.0, 1.0, 1.0), 200.0), "clearance", batches, a.repeats, True)

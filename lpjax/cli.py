@@ -406,7 +406,6 @@ def batch_clearance(
         dict of NumPy arrays: ``value`` (N, M), ``point`` (N, M, 3) robot frame,
         ``converged`` (N, M), ``multiplier`` (N, M).
     """
-    import jax
     import jax.numpy as jnp
     import numpy as np
 
@@ -426,7 +425,9 @@ def batch_clearance(
         r = clearance(rob, rp, obs, op)
         return r.value, r.point, r.converged, r.multiplier
 
-    fn = jax.jit(one)
+    # Eager, not jitted: an eager clearance call spreads the chunk over every
+    # device (one loop per core, see use_all_cores); its kernel is jitted inside.
+    fn = one
     out = {
         "value": np.empty((n, m)),
         "point": np.empty((n, m, 3)),
@@ -749,7 +750,10 @@ def build_parser() -> argparse.ArgumentParser:
             "              clearance and where, timing\n"
             "Pose file: N rows of  x y z qw qx qy qz  (.npy array of shape (N, 7), or .csv\n"
             "with commas or spaces, '#' comments and one optional header line);\n"
-            "quaternions scalar first, unit norm within 1e-6.\n\n" + ROBOT_SPEC_HELP
+            "quaternions scalar first, unit norm within 1e-6.\n"
+            "Cores: XLA:CPU runs one clearance loop per device, so unless XLA_FLAGS\n"
+            "already sets --xla_force_host_platform_device_count, check makes one CPU\n"
+            "device per available core and spreads every chunk over them.\n\n" + ROBOT_SPEC_HELP
         ),
         epilog="exit codes: 0 every pose safe and converged; 1 some pose unsafe or not\n"
         "            converged; 2 bad input; 3 internal error; 130 interrupted",
@@ -881,6 +885,30 @@ def enable_compilation_cache() -> str | None:
     return path
 
 
+def use_all_cores() -> int | None:
+    """One XLA CPU device per available core, for ``lpjax check``.
+
+    XLA:CPU runs a loop on one core; :func:`lpjax.clearance` runs one loop per
+    device and spreads eager batches over all devices, so this is what lets a
+    check use every core. Only before JAX has started (the flag is read once) and
+    only when ``XLA_FLAGS`` does not already choose a device count. Returns the
+    device count set, or None.
+    """
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags or xla_bridge.backends_are_initialized():
+        return None
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        cores = os.cpu_count() or 1
+    if cores < 2:
+        return None
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={cores}".strip()
+    return cores
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``lpjax`` command; returns the exit code."""
     import matplotlib
@@ -894,6 +922,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     except SystemExit as e:  # --help, --version, usage errors
         return int(e.code) if isinstance(e.code, int) else EXIT_BAD_INPUT
+    if args.command == "check":
+        use_all_cores()
     if args.command in ("solve", "check", "validate"):
         enable_compilation_cache()
     try:

@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+import importlib
+import json
 import os
 import subprocess
 import sys
@@ -357,41 +359,94 @@ def test_chunking_and_jit_without_recompilation():
     assert run._cache_size() == before
 
 
-def test_sharded_batch_matches_unsharded():
-    code = textwrap.dedent(
-        """
-        import numpy as np, jax, jax.numpy as jnp
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-        from scipy.spatial.transform import Rotation
-        import lpjax
-        from lpjax.collision import clearance
-        assert len(jax.devices()) == 2
-        rng = np.random.default_rng(0)
-        n = 64
-        pos = rng.uniform(-8, 8, (n, 3))
-        quat = Rotation.random(n, random_state=0).as_quat()[:, [3, 0, 1, 2]]
-        robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
-        obstacle = lpjax.Cuboid((10.0, 2.0, 5.0), 200.0)
-        ref = clearance(robot, lpjax.Pose(pos, quat), obstacle, lpjax.Pose(np.zeros(3))).value
-        mesh = Mesh(np.array(jax.devices()), ("pairs",))
-        sh = NamedSharding(mesh, PartitionSpec("pairs"))
-        p_s = jax.device_put(jnp.asarray(pos), sh)
-        q_s = jax.device_put(jnp.asarray(quat), sh)
-        def run(p, q):
-            return clearance(robot, lpjax.Pose(p, q), obstacle, lpjax.Pose(jnp.zeros(3))).value
-        out = jax.jit(run)(p_s, q_s)
-        np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=1e-12)
-        print("OK", out.sharding)
-        """
-    )
+def _run_two_devices(code: str) -> str:
     env = dict(os.environ)
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     env["JAX_PLATFORMS"] = "cpu"
     proc = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+        [sys.executable, "-c", textwrap.dedent(code)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "OK" in proc.stdout
+    return proc.stdout
+
+
+def test_sharded_batch_is_split_across_devices():
+    """A batch sharded over two CPU devices is computed one half per device (the
+    kernel's outputs stay sharded, where a replicated loop would gather them), eager
+    calls spread themselves over both devices, and both agree with one device."""
+    code = """
+        import json, importlib
+        import numpy as np, jax, jax.numpy as jnp
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+        from scipy.spatial.transform import Rotation
+        import lpjax
+        C = importlib.import_module("lpjax.collision.clearance")
+        assert len(jax.devices()) == 2 and C._lanes() == 2
+        rng = np.random.default_rng(0)
+        n = 300
+        pos = rng.uniform(-8, 8, (n, 3))
+        quat = Rotation.random(n, random_state=0).as_quat()[:, [3, 0, 1, 2]]
+        robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
+        obstacle = lpjax.Cuboid((10.0, 2.0, 5.0), 200.0)
+        op = lpjax.Pose(np.zeros(3))
+        sh = NamedSharding(Mesh(np.array(jax.devices()), ("pairs",)), PartitionSpec("pairs"))
+        # the kernel on sharded leaves: each device keeps (computes) its half
+        batch, leaves = C._leaves(robot, lpjax.Pose(pos, quat), obstacle, op)
+        flat = [x.reshape((n,) + x.shape[1:]) for x in leaves]
+        tiles = C._num_tiles(n, C.DEFAULT_CHUNK_SIZE, C.TILE["regular"], 2)
+        flat = [jax.device_put(x, sh) for x in C._pad(flat, tiles)]
+        value = C._clearance_flat(
+            tuple(flat), bent=False, iters=10, pieces=1, starts=1, lanes=2
+        )[0]
+        assert value.sharding.spec == PartitionSpec("pairs"), value.sharding
+        half = tiles * C.TILE["regular"] // 2
+        assert [s.data.shape[0] for s in value.addressable_shards] == [half, half]
+        def run(p, q):
+            return C.clearance(robot, lpjax.Pose(p, q), obstacle, op).value
+        jitted = np.asarray(jax.jit(run)(jax.device_put(pos, sh), jax.device_put(quat, sh)))
+        eager = np.asarray(run(pos, quat))
+        np.testing.assert_array_equal(np.asarray(value)[:n], eager)
+        # a user's own jit compiles the kernel in another context: last bits only
+        np.testing.assert_allclose(jitted, eager, rtol=1e-12, atol=1e-14)
+        print(json.dumps(eager.tolist()))
+        """
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    two = np.array(json.loads(proc.stdout.strip().splitlines()[-1]))
+    rng = np.random.default_rng(0)
+    pos = rng.uniform(-8, 8, (300, 3))
+    quat = Rotation.random(300, random_state=0).as_quat()[:, [3, 0, 1, 2]]
+    one = clearance(
+        lpjax.Cuboid((2.0, 1.0, 1.0), 200.0),
+        lpjax.Pose(pos, quat),
+        lpjax.Cuboid((10.0, 2.0, 5.0), 200.0),
+        lpjax.Pose(np.zeros(3)),
+    )
+    assert bool(np.all(one.converged))
+    np.testing.assert_allclose(two, np.asarray(one.value), rtol=1e-12, atol=1e-14)
+
+
+def test_padding_gives_every_lane_at_least_two_tiles():
+    num_tiles = importlib.import_module("lpjax.collision.clearance")._num_tiles
+    for lanes in (1, 2, 3, 8):
+        for n in (1, 63, 64, 65, 1000, 5000, 100_000):
+            t = num_tiles(n, 1024, 64, lanes)
+            assert t % lanes == 0 and t // lanes >= 2 and t * 64 >= n, (n, lanes, t)
+            if lanes == 1:  # one device: unchanged buckets
+                assert t == max(2, -(-n // 64)) or t in (2, 4, 8, 16) or t % 16 == 0
 
 
 def test_bad_input_raises_clear_errors():

@@ -844,3 +844,35 @@ def test_real_solve_then_plot(tmp_path, capsys):
     (out / "controls.png").unlink()
     assert run(["plot", str(out), "--no-animation"], capsys)[0] == 0
     assert (out / "controls.png").stat().st_size > 10_000
+
+
+def test_check_uses_one_cpu_device_per_core():
+    """`lpjax check` makes one XLA CPU device per available core (clearance runs one
+    loop per device), unless XLA_FLAGS chooses a count or JAX has already started."""
+    code = textwrap.dedent(
+        """
+        import os, jax
+        from lpjax import cli
+        set_ = cli.use_all_cores()
+        cores = len(os.sched_getaffinity(0))
+        print(set_, jax.device_count(), cores, cli.use_all_cores())
+        """
+    )
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    set_, count, cores, again = out.stdout.split()
+    if int(cores) >= 2:
+        assert set_ == str(cores) and count == cores
+    else:
+        assert set_ == "None" and count == "1"
+    assert again == "None"  # JAX has started: the device count can no longer change
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[:2] == ["None", "1"]  # the user's choice wins

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import _config  # noqa: F401  (x64)
 from ..geometry import bent as _bent
@@ -38,7 +39,7 @@ Array = jax.Array
 
 # Floor for r_i: sqrt(tiny), not tiny, because XLA on CPU flushes subnormals to 0
 # and q_i = r_i * m / N must stay a normal number for the division G / q.
-_FLOOR = float(jnp.sqrt(jnp.finfo(jnp.float64).tiny))
+_FLOOR = float(np.sqrt(np.finfo(np.float64).tiny))
 
 unbend = _bent.unbend
 bend = _bent.bend

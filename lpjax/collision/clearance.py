@@ -54,13 +54,24 @@ every shape parameter (half-lengths, curvature, p).
 Batching: every leaf (poses, shape parameters) may carry leading batch axes;
 they are broadcast against each other explicitly (mismatch -> ``ValueError``).
 The pairs are padded (with copies of the first pair, dropped afterwards) to
-at least two whole tiles of :data:`TILE` pairs and processed one tile at a
-time (``lax.map`` over tiles, ``vmap`` inside), so memory is bounded by the
+at least two whole tiles of :data:`TILE` pairs per lane and processed one tile
+at a time (``lax.map`` over tiles, ``vmap`` inside), so memory is bounded by the
 tile, not the batch.
 
-Reproducibility: every result is bit-identical whatever the batch size and
-``chunk_size`` (a pair alone, in any batch, in any position), converged or
-not, ``iterations`` included. XLA's fusion decisions depend on the array
+Devices: there is one lane (an independent loop over tiles) per device of the
+default backend. A batch sharded across devices (``jax.sharding``, e.g. on CPU
+with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``) is partitioned
+along the lanes, so each device loops over its own share; eager calls with
+several devices spread the batch over all of them by themselves (the result is
+then sharded too). XLA:CPU runs one loop on one core, so this is how a call
+uses more than one core; ``lpjax check`` sets the device count to the number
+of cores.
+
+Reproducibility: for a given number of devices, every result is
+bit-identical whatever the batch size and ``chunk_size`` (a pair alone, in
+any batch, in any position), converged or not, ``iterations`` included
+(between device counts the compiled kernel differs: last bits, amplified on
+non-converged pairs as follows). XLA's fusion decisions depend on the array
 widths and on whether the kernel sits in a loop body, and another fusion can
 round differently (measured: last-bit differences between vmap widths 64, 128
 and 2048, and between a loop body and top level), which a non-converged Newton
@@ -322,33 +333,71 @@ def _pair_fn(bent: bool, iters: int, pieces: int, starts: int):
     return pair
 
 
-@functools.partial(jax.jit, static_argnames=("bent", "iters", "pieces", "starts"))
-def _clearance_flat(leaves, *, bent, iters, pieces, starts):
-    """The pairs of ``leaves`` (m * tile of them, m >= 2), ``lax.map`` over tiles."""
+@functools.partial(jax.jit, static_argnames=("bent", "iters", "pieces", "starts", "lanes"))
+def _clearance_flat(leaves, *, bent, iters, pieces, starts, lanes):
+    """The pairs of ``leaves`` (lanes * m * tile of them, m >= 2): ``lanes`` independent
+    loops (``vmap`` over lanes of ``lax.map`` over tiles). The lane axis is what a
+    batch sharded across devices is partitioned along: each device runs its own loop."""
     pair = _pair_fn(bent, iters, pieces, starts)
     tile = TILE["bent" if bent else "regular"]
     n = leaves[0].shape[0]
-    m = n // tile
-    assert m >= 2 and m * tile == n, (n, tile)
-    tiles = tuple(x.reshape((m, tile) + x.shape[1:]) for x in leaves)
-    outs = jax.lax.map(jax.vmap(pair), tiles)
-    return tuple(o.reshape((n,) + o.shape[2:]) for o in outs)
+    m = n // (tile * lanes)
+    assert m >= 2 and m * tile * lanes == n, (n, tile, lanes)
+    if lanes == 1:  # the one-device program, unchanged
+        tiles = tuple(x.reshape((m, tile) + x.shape[1:]) for x in leaves)
+        outs = jax.lax.map(jax.vmap(pair), tiles)
+        return tuple(o.reshape((n,) + o.shape[2:]) for o in outs)
+    tiles = tuple(x.reshape((lanes, m, tile) + x.shape[1:]) for x in leaves)
+    outs = jax.vmap(lambda t: jax.lax.map(jax.vmap(pair), t))(tiles)
+    return tuple(o.reshape((n,) + o.shape[3:]) for o in outs)
 
 
-def _num_tiles(n: int, chunk: int, tile: int) -> int:
-    """Tiles the batch is padded to: at least 2, a power of two up to one chunk, whole
-    chunks beyond (a chunk is ``chunk`` pairs rounded up to whole tiles).
+def _pad(flat: list[Array], tiles: int, bent: bool = False) -> list[Array]:
+    """Pad pairs (leading axis) to ``tiles`` whole tiles by repeating the first pair
+    (its results are dropped afterwards)."""
+    tile = TILE["bent" if bent else "regular"]
+    pad = tiles * tile - flat[0].shape[0]
+    return [jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) for x in flat]
 
-    At least 2 so that XLA never inlines the loop (it does for a trip count of 1, and
-    the inlined kernel is compiled, hence rounded, differently). The buckets bound the
-    number of distinct shapes, hence of compilations, over calls with varying batch
-    sizes.
+
+def _lanes() -> int:
+    """Independent loops per call: one per device of the default backend."""
+    return jax.device_count()
+
+
+def _spread(flat: list[Array], lanes: int) -> list[Array]:
+    """Eager calls with several devices: split the (padded) batch across all of them.
+
+    Under ``jit`` the caller's input shardings decide instead (XLA partitions the
+    lane axis when the batch is sharded)."""
+    if lanes == 1 or not is_concrete(flat):
+        return flat
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.devices()
+    if len(devices) != lanes:
+        return flat
+    sharding = NamedSharding(Mesh(np.array(devices), ("pairs",)), PartitionSpec("pairs"))
+    return [jax.device_put(x, sharding) for x in flat]
+
+
+def _num_tiles(n: int, chunk: int, tile: int, lanes: int = 1) -> int:
+    """Tiles the batch is padded to: at least 2 per lane, per lane a power of two up to
+    one chunk, whole chunks beyond (a chunk is ``chunk`` pairs rounded up to whole
+    tiles).
+
+    At least 2 per lane so that XLA never inlines a lane's loop (it does for a trip
+    count of 1, and the inlined kernel is compiled, hence rounded, differently). The
+    buckets bound the number of distinct shapes, hence of compilations, over calls
+    with varying batch sizes.
     """
-    need = -(-n // tile)
+    need = -(-n // (tile * lanes))  # tiles per lane
     per_chunk = max(1, -(-chunk // tile))
     if need > per_chunk:
-        return max(2, -(-need // per_chunk) * per_chunk)
-    return max(2, min(per_chunk, 1 << (need - 1).bit_length()))
+        per_lane = max(2, -(-need // per_chunk) * per_chunk)
+    else:
+        per_lane = max(2, min(per_chunk, 1 << (need - 1).bit_length()))
+    return per_lane * lanes
 
 
 def clearance(
@@ -415,16 +464,15 @@ def clearance(
     n = int(np.prod(batch)) if batch else 1
     core = [x.shape[len(batch) :] for x in leaves]
     flat = [x.reshape((n,) + c) for x, c in zip(leaves, core, strict=True)]
-    tile = TILE["bent" if bent else "regular"]
-    pad = _num_tiles(n, chunk, tile) * tile - n
-    # Padding repeats the first pair; its results are dropped below.
-    flat = [jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) for x in flat]
+    lanes = _lanes()
+    flat = _pad(flat, _num_tiles(n, chunk, TILE["bent" if bent else "regular"], lanes), bent)
     value, point, mult, conv, count = _clearance_flat(
-        tuple(flat),
+        tuple(_spread(flat, lanes)),
         bent=bent,
         iters=int(iters),
         pieces=pieces if bent else 1,
         starts=starts if bent else 1,
+        lanes=lanes,
     )
     value, point, mult, conv, count = (x[:n] for x in (value, point, mult, conv, count))
     return build(
