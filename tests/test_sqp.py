@@ -486,3 +486,27 @@ def test_positive_definiteness_check_is_right_and_silent_on_a_superlu_trap(capfd
     assert _SQP._is_pd(indefinite) is False
     out = capfd.readouterr().out
     assert out == "", out
+
+
+def test_proximal_weight_grows_from_its_current_level_after_a_short_step():
+    """Levenberg-Marquardt rule: x4 after a short step, /4 after a full one, and the
+    1e-4 * h_scale start only from 0. Restarting at the start value after every short
+    step made the paper-bendable iterates creep in a sawtooth (perturbed start 4)."""
+    nlp = NLP(lambda x, p: jnp.sum((x - 1.0) ** 2), 2)
+    S = _SQP(compile_nlp(nlp), (), SQPOptions(), time.perf_counter())
+    S.h_scale = 1e4
+    S.update_prox(0.01)  # short step from 0: the start value
+    assert S.prox == pytest.approx(1.0)
+    for _ in range(6):
+        S.update_prox(1.0)
+    assert S.prox == pytest.approx(4.0**-6)
+    S.update_prox(0.05)  # short again: x4 of where the full steps left it
+    assert S.prox == pytest.approx(4.0**-5)
+    S.update_prox(0.5)  # neither short nor full: unchanged
+    assert S.prox == pytest.approx(4.0**-5)
+    for _ in range(30):
+        S.update_prox(1.0)
+    assert S.prox == 0.0  # vanishes near a solution
+    for _ in range(40):
+        S.update_prox(0.0)
+    assert S.prox == pytest.approx(1e2 * S.h_scale)  # capped

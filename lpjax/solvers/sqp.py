@@ -163,7 +163,7 @@ class SQPOptions:
         proximal: adaptive proximal term ``prox * I`` added to the convexified exact
             Hessian (Levenberg-Marquardt-like, a soft trust region in the null space of
             the active constraints): multiplied by 4 after a step with alpha < 0.1
-            (starting at 1e-4 max(1, max|diag H|)), divided by 4 after a full step
+            (from 1e-4 max(1, max|diag H|) when it is 0), divided by 4 after a full step
             (and dropped below 1e-8 of that scale), so it vanishes near a solution and
             the local convergence stays superlinear [True].
         delta_init, delta_min, delta_max: shift parameters [1e-4, 1e-20, 1e20].
@@ -938,8 +938,13 @@ class _SQP:
         if sol.status == _OSQP_TIME_LIMIT:
             raise _Failure(Status.TIME_LIMIT, f"time limit reached inside the {what}")
         if sol.status not in (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE):
-            # unbounded / non-convex verdicts: a more regularised Hessian may cure them
-            retry = sol.status in _OSQP_DUAL_INFEASIBLE or sol.status == _OSQP_NON_CVX
+            # unbounded / non-convex verdicts, and ADMM running out of iterations (after
+            # its own retry with 4x the budget): a more regularised, better conditioned
+            # Hessian may cure them
+            retry = sol.status in _OSQP_DUAL_INFEASIBLE or sol.status in (
+                _OSQP_NON_CVX,
+                _OSQP_MAX_ITER,
+            )
             raise _Failure(Status.QP_FAILURE, f"OSQP {what}: status '{sol.status_str}'", retry)
         if not _finite(sol.x, sol.y):
             raise _Failure(Status.QP_FAILURE, f"OSQP {what}: non-finite solution")
@@ -1181,10 +1186,19 @@ class _SQP:
         return max(0.0, v0 - self._lin_viol(pt, d))
 
     def update_prox(self, alpha: float) -> None:
-        """Adaptive proximal weight after a step of length ``alpha`` (see ``proximal``)."""
+        """Adaptive proximal weight after a step of length ``alpha`` (see ``proximal``).
+
+        Levenberg-Marquardt-like: times 4 after a short step (alpha < 0.1), divided by 4
+        after a full one. It starts at ``1e-4 * h_scale`` only when it is 0: restarting
+        there after every short step (it was) threw away the level the full steps had
+        decayed it to, and the iterates crept in a sawtooth (each short step followed by
+        some eight tiny ones; paper-bendable from perturbed start 4: 946 iterations and
+        an OSQP failure, now solved).
+        """
         scale = self.h_scale
         if alpha < 0.1:
-            self.prox = min(max(4.0 * self.prox, 1e-4 * scale), 1e2 * scale)
+            start = 1e-4 * scale if self.prox == 0.0 else 0.0
+            self.prox = min(max(4.0 * self.prox, start), 1e2 * scale)
         elif alpha == 1.0:
             self.prox = self.prox / 4.0 if self.prox > 1e-8 * scale else 0.0
 
