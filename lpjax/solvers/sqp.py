@@ -314,7 +314,7 @@ def _qp_residuals(
     """
     ax = A @ x
     stat = float(np.max(np.abs(P @ x + q + A.T @ y), initial=0.0))
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", over="ignore"):  # inf: not a solution
         prim = float(np.max(np.maximum(l - ax, 0.0), initial=0.0))
         prim = max(prim, float(np.max(np.maximum(ax - u, 0.0), initial=0.0)))
         gl = np.where(y < 0, -y * (ax - l), 0.0)
