@@ -574,11 +574,14 @@ class _QP:
 class _Failure(Exception):
     """Ends the solve with ``status`` unless ``retry`` (more regularisation may help)."""
 
-    def __init__(self, status: Status, detail: str, retry: bool = False) -> None:
+    def __init__(
+        self, status: Status, detail: str, retry: bool = False, retry_limit: int = 4
+    ) -> None:
         super().__init__(detail)
         self.status = status
         self.detail = detail
         self.retry = retry
+        self.retry_limit = retry_limit  # retries of one iteration that may follow
 
 
 #: Largest constraint violation (max norm) at which a QP is first tried on the previous
@@ -938,14 +941,17 @@ class _SQP:
         if sol.status == _OSQP_TIME_LIMIT:
             raise _Failure(Status.TIME_LIMIT, f"time limit reached inside the {what}")
         if sol.status not in (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE):
-            # unbounded / non-convex verdicts, and ADMM running out of iterations (after
-            # its own retry with 4x the budget): a more regularised, better conditioned
-            # Hessian may cure them
-            retry = sol.status in _OSQP_DUAL_INFEASIBLE or sol.status in (
-                _OSQP_NON_CVX,
-                _OSQP_MAX_ITER,
+            # unbounded / non-convex verdicts: a more regularised Hessian may cure them;
+            # so may it ADMM running out of iterations (after its own retry with 4x the
+            # budget), but that costs 5x qp_max_iter ADMM iterations a time: twice at most
+            max_iter = sol.status == _OSQP_MAX_ITER
+            retry = max_iter or sol.status in _OSQP_DUAL_INFEASIBLE or sol.status == _OSQP_NON_CVX
+            raise _Failure(
+                Status.QP_FAILURE,
+                f"OSQP {what}: status '{sol.status_str}'",
+                retry,
+                retry_limit=2 if max_iter else 4,
             )
-            raise _Failure(Status.QP_FAILURE, f"OSQP {what}: status '{sol.status_str}'", retry)
         if not _finite(sol.x, sol.y):
             raise _Failure(Status.QP_FAILURE, f"OSQP {what}: non-finite solution")
 
@@ -1751,7 +1757,7 @@ def solve(
             tight_qp = False
             retries = 0
         except _Failure as e:
-            if e.retry and retries < 4 and S.remaining() > 0:
+            if e.retry and retries < e.retry_limit and S.remaining() > 0:
                 retries += 1
                 scale = S.h_scale
                 extra_delta = max(10.0 * max(delta, extra_delta), 1e-4 * scale)
