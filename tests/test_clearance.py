@@ -414,18 +414,7 @@ def test_sharded_batch_is_split_across_devices():
         np.testing.assert_allclose(jitted, eager, rtol=1e-12, atol=1e-14)
         print(json.dumps(eager.tolist()))
         """
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    env["JAX_PLATFORMS"] = "cpu"
-    proc = subprocess.run(
-        [sys.executable, "-c", textwrap.dedent(code)],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    two = np.array(json.loads(proc.stdout.strip().splitlines()[-1]))
+    two = np.array(json.loads(_run_two_devices(code).strip().splitlines()[-1]))
     rng = np.random.default_rng(0)
     pos = rng.uniform(-8, 8, (300, 3))
     quat = Rotation.random(300, random_state=0).as_quat()[:, [3, 0, 1, 2]]
@@ -445,8 +434,12 @@ def test_padding_gives_every_lane_at_least_two_tiles():
         for n in (1, 63, 64, 65, 1000, 5000, 100_000):
             t = num_tiles(n, 1024, 64, lanes)
             assert t % lanes == 0 and t // lanes >= 2 and t * 64 >= n, (n, lanes, t)
-            if lanes == 1:  # one device: unchanged buckets
-                assert t == max(2, -(-n // 64)) or t in (2, 4, 8, 16) or t % 16 == 0
+    # one device: the buckets as before lanes (powers of two up to a chunk of 16 tiles,
+    # whole chunks beyond); two: the same per lane
+    expect = {1: [2, 2, 2, 2, 16, 80, 1568], 2: [4, 4, 4, 4, 16, 96, 1568]}
+    for lanes, tiles in expect.items():
+        got = [num_tiles(n, 1024, 64, lanes) for n in (1, 63, 64, 65, 1000, 5000, 100_000)]
+        assert got == tiles, (lanes, got)
 
 
 def test_bad_input_raises_clear_errors():
