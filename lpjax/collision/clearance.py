@@ -62,8 +62,8 @@ Devices: there is one lane (an independent loop over tiles) per device of the
 default backend. A batch sharded across devices (``jax.sharding``, e.g. on CPU
 with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``) is partitioned
 along the lanes, so each device loops over its own share; eager calls with
-several devices spread the batch over all of them by themselves (the result is
-then sharded too). XLA:CPU runs one loop on one core, so this is how a call
+several devices spread the batch over all of them by themselves (the result
+comes back replicated on those devices). XLA:CPU runs one loop on one core, so this is how a call
 uses more than one core; ``lpjax check`` sets the device count to the number
 of cores.
 
