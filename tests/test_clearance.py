@@ -398,7 +398,7 @@ def test_sharded_batch_is_split_across_devices():
         batch, leaves = C._leaves(robot, lpjax.Pose(pos, quat), obstacle, op)
         flat = [x.reshape((n,) + x.shape[1:]) for x in leaves]
         tiles = C._num_tiles(n, C.DEFAULT_CHUNK_SIZE, C.TILE["regular"], 2)
-        flat = [jax.device_put(x, sh) for x in C._pad(flat, tiles)]
+        flat = [jax.device_put(x, sh) for x in C._pad(flat, tiles * C.TILE["regular"])]
         value = C._clearance_flat(
             tuple(flat), bent=False, iters=10, pieces=1, starts=1, lanes=2
         )[0]

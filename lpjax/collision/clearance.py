@@ -352,11 +352,10 @@ def _clearance_flat(leaves, *, bent, iters, pieces, starts, lanes):
     return tuple(o.reshape((n,) + o.shape[3:]) for o in outs)
 
 
-def _pad(flat: list[Array], tiles: int, bent: bool = False) -> list[Array]:
-    """Pad pairs (leading axis) to ``tiles`` whole tiles by repeating the first pair
-    (its results are dropped afterwards)."""
-    tile = TILE["bent" if bent else "regular"]
-    pad = tiles * tile - flat[0].shape[0]
+def _pad(flat: list[Array], size: int) -> list[Array]:
+    """Pad pairs (leading axis) to ``size`` by repeating the first pair (its results are
+    dropped afterwards)."""
+    pad = size - flat[0].shape[0]
     return [jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) for x in flat]
 
 
@@ -465,7 +464,8 @@ def clearance(
     core = [x.shape[len(batch) :] for x in leaves]
     flat = [x.reshape((n,) + c) for x, c in zip(leaves, core, strict=True)]
     lanes = _lanes()
-    flat = _pad(flat, _num_tiles(n, chunk, TILE["bent" if bent else "regular"], lanes), bent)
+    tile = TILE["bent" if bent else "regular"]
+    flat = _pad(flat, _num_tiles(n, chunk, tile, lanes) * tile)
     value, point, mult, conv, count = _clearance_flat(
         tuple(_spread(flat, lanes)),
         bent=bent,
