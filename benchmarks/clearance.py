@@ -189,17 +189,35 @@ def bench_jacobian(repeats):
             p=jnp.asarray(200.0),
         ),
     }
+    from lpjax.collision.constraints import _residuals_and_jacobian_autodiff
+
+    zero = jnp.asarray(0.0)
     for rname, robot in robots.items():
         for form in ("multiplier", "paper"):
+            params = {"robot": rname, "form": form, "nodes": t, "obstacles": m}
             fn = lambda rp_, v_, lam_, robot=robot, form=form: residuals_and_jacobian(  # noqa: E731
                 form, robot, rp_, obstacles, op, v_, lam_
             )
             ts = timed(fn, (rp, v, lam), repeats)
-            emit(
-                name="safety_jacobian",
-                params={"robot": rname, "form": form, "nodes": t, "obstacles": m},
-                **stats(t * m, ts),
-            )
+            ours = stats(t * m, ts)
+            emit(name="safety_jacobian", params=params, **ours)
+            if rname == "Cuboid":
+                # peer: jax.jacfwd of the single-pair kernels, vmapped (what the closed
+                # form replaced for regular robots; still the path for bent robots)
+                ref = lambda rp_, v_, lam_, robot=robot, form=form: (  # noqa: E731
+                    _residuals_and_jacobian_autodiff(
+                        form, robot, rp_, obstacles, op, v_, lam_, zero
+                    )
+                )
+                peer = stats(t * m, timed(ref, (rp, v, lam), repeats))
+                emit(name="safety_jacobian_jacfwd", params=params, **peer)
+                emit(
+                    name="ratio",
+                    variant="safety_jacobian / safety_jacobian_jacfwd",
+                    params=params,
+                    median=ours["median"] / peer["median"],
+                    units="x",
+                )
 
 
 def bench_agreement():
@@ -246,7 +264,18 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--skip-bent", action="store_true")
     ap.add_argument("--devices", type=int, default=1, help="CPU devices, poses sharded across them")
+    ap.add_argument(
+        "--only",
+        choices=("clearance", "jacobian", "agreement"),
+        help="run one part only (default: all)",
+    )
     a = ap.parse_args()
+    if a.only == "jacobian":
+        bench_jacobian(a.repeats)
+        return
+    if a.only == "agreement":
+        bench_agreement()
+        return
     batches = [n for n in (1_000, 10_000, 100_000, 1_000_000) if n <= a.max_batch]
     bench_clearance(lpjax.Cuboid((2.0, 1.0, 1.0), 200.0), "clearance", batches, a.repeats, True)
     if not a.skip_bent:
@@ -254,6 +283,8 @@ def main():
         bench_clearance(
             bent, "bent_clearance", [b for b in batches if b <= 10_000], a.repeats, False
         )
+    if a.only == "clearance":
+        return
     bench_jacobian(a.repeats)
     bench_agreement()
 

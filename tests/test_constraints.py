@@ -237,18 +237,29 @@ def test_grid_matches_single_calls(form, bent):
 
 
 @pytest.mark.parametrize("form", ["multiplier", "paper"])
-def test_jacobian_matches_finite_differences(form):
-    robot, rp, obstacles, op, v, lam = _grid_inputs(t=3, m=2, bent=True, seed=4)
+@pytest.mark.parametrize("bent", [False, True])
+def test_jacobian_matches_finite_differences(form, bent):
+    # the regular robot's Jacobian is closed form (collision/_grid_jacobian.py), the
+    # bent robot's is jax.jacfwd of the kernels: both against central differences
+    robot, rp, obstacles, op, v, lam = _grid_inputs(t=3, m=2, bent=bent, seed=4)
     jac = residuals_and_jacobian(form, robot, rp, obstacles, op, v, lam)
     base = jac.residuals.stacked()
-    assert jac.v.shape == (3, 2, 14, 3) and jac.quaternion.shape == (3, 2, 14, 4)
+    k = 14 if bent else 6
+    assert jac.v.shape == (3, 2, k, 3) and jac.quaternion.shape == (3, 2, k, 4)
+    assert jac.position.shape == (3, 2, k, 3) and jac.curvature.shape == (3, 2, k)
     h = 1e-6
 
     def stacked(
-        position=rp.position, quaternion=rp.quaternion, curvature=robot.curvature, vv=v, ll=lam
+        position=rp.position,
+        quaternion=rp.quaternion,
+        curvature=robot.curvature if bent else None,
+        vv=v,
+        ll=lam,
     ):
-        rb = build(
-            lpjax.BentCuboid, half_lengths=robot.half_lengths, curvature=curvature, p=robot.p
+        rb = (
+            build(lpjax.BentCuboid, half_lengths=robot.half_lengths, curvature=curvature, p=robot.p)
+            if bent
+            else robot
         )
         pose = build(lpjax.Pose, position=position, quaternion=quaternion)
         return residuals_grid(form, rb, pose, obstacles, op, vv, ll).stacked()
@@ -276,11 +287,16 @@ def test_jacobian_matches_finite_differences(form):
                 np.testing.assert_allclose(
                     np.asarray(d_an)[t, j, :, c], fd[t, j], atol=2e-6, rtol=1e-5, err_msg=name
                 )
-    kap = np.asarray(robot.curvature)
-    e = np.zeros_like(kap)
-    e[1] = h
-    fd = (np.asarray(stacked(curvature=kap + e)) - np.asarray(stacked(curvature=kap - e))) / (2 * h)
-    np.testing.assert_allclose(np.asarray(jac.curvature)[1], fd[1], atol=2e-6, rtol=1e-5)
+    if bent:
+        kap = np.asarray(robot.curvature)
+        e = np.zeros_like(kap)
+        e[1] = h
+        fd = (np.asarray(stacked(curvature=kap + e)) - np.asarray(stacked(curvature=kap - e))) / (
+            2 * h
+        )
+        np.testing.assert_allclose(np.asarray(jac.curvature)[1], fd[1], atol=2e-6, rtol=1e-5)
+    else:
+        assert np.all(np.asarray(jac.curvature) == 0)
     if form == "multiplier":
         e = np.zeros_like(np.asarray(lam))
         e[0, 1] = h
@@ -288,6 +304,75 @@ def test_jacobian_matches_finite_differences(form):
         np.testing.assert_allclose(np.asarray(jac.lam)[0, 1], fd[0, 1], atol=1e-8)
     else:
         assert np.all(np.asarray(jac.lam) == 0)
+
+
+def _special_points(rp, op, v):
+    """Closest points on the robot's centre and on a coordinate axis (where the norms'
+    guards and the sign(x) terms act), and one at the obstacle's centre (w = 0 up to
+    rounding: there the Hessian ~ (p - 1) / |w| is ill-conditioned, so only finiteness
+    is compared); returns (v, index of the w = 0 pair)."""
+    v = np.array(v)
+    v[0, 0] = 0.0
+    v[1, 0, 1:] = 0.0
+    r_t = np.asarray(lpjax.se3.quat_to_matrix(rp.quaternion[2]))
+    v[2, 1] = r_t.T @ (np.asarray(op.position[1]) - np.asarray(rp.position[2]))
+    return jnp.asarray(v), (2, 1)
+
+
+@pytest.mark.parametrize("form", ["multiplier", "paper"])
+@pytest.mark.parametrize("shared", [False, True])
+def test_regular_closed_form_jacobian_equals_autodiff(form, shared):
+    """The closed-form regular-robot Jacobian equals jax.jacfwd of the single-pair
+    kernels (the reference path kept for bent robots): batched and shared shape
+    parameters, p from 1.5 to 200, degenerate closest points."""
+    from lpjax.collision.constraints import _residuals_and_jacobian_autodiff
+
+    t, m = 6, 4
+    _, rp, obstacles, op, v, lam = _grid_inputs(t=t, m=m, bent=False, seed=7)
+    rng = np.random.default_rng(7)
+    if shared:  # one robot and one obstacle shape for every node / obstacle
+        robot = lpjax.Cuboid((2.0, 1.0, 0.5), 20.0)
+        obstacles = lpjax.Cuboid((3.0, 1.0, 2.0), 1.5)
+    else:  # per-node robot shapes and per-obstacle exponents 1.5 .. 200
+        robot = build(
+            lpjax.Cuboid,
+            half_lengths=jnp.asarray(rng.uniform(0.5, 3, (t, 3))),
+            p=jnp.asarray([2.0, 4.0, 7.5, 20.0, 200.0, 1.5]),
+        )
+        obstacles = build(
+            lpjax.Cuboid, half_lengths=obstacles.half_lengths, p=jnp.asarray([2.0, 200.0, 1.5, 9.0])
+        )
+    v, centre = _special_points(rp, op, v)
+    margin = jnp.asarray(0.05)
+    ref = _residuals_and_jacobian_autodiff(form, robot, rp, obstacles, op, v, lam, margin)
+    got = residuals_and_jacobian(form, robot, rp, obstacles, op, v, lam, margin=0.05)
+    assert got.names == ref.names
+    for name in ("position", "quaternion", "curvature", "v", "lam"):
+        a, b = np.array(getattr(got, name)), np.array(getattr(ref, name))
+        assert a.shape == b.shape, name
+        assert np.all(np.isfinite(a)), name
+        a[centre], b[centre] = 0.0, 0.0
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10, err_msg=name)
+    np.testing.assert_allclose(
+        np.asarray(got.residuals.stacked()), np.asarray(ref.residuals.stacked()), atol=1e-13
+    )
+    # and the same under an outer jit
+    jitted = jax.jit(lambda v_: residuals_and_jacobian(form, robot, rp, obstacles, op, v_, lam))
+    np.testing.assert_allclose(
+        np.asarray(jitted(v).quaternion),
+        np.asarray(residuals_and_jacobian(form, robot, rp, obstacles, op, v, lam).quaternion),
+        atol=1e-14,
+    )
+
+
+def test_regular_closed_form_jacobian_propagates_nan_under_jit():
+    """Inside a jit (no boundary check) a NaN closest point gives NaN, not numbers."""
+    _, rp, obstacles, op, v, lam = _grid_inputs(t=2, m=2, bent=False, seed=3)
+    robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
+    f = jax.jit(lambda v_: residuals_and_jacobian("multiplier", robot, rp, obstacles, op, v_, lam))
+    out = f(v.at[0, 0, 0].set(jnp.nan))
+    assert np.all(np.isnan(np.asarray(out.v)))
+    assert np.all(np.isfinite(np.asarray(f(v).v)))
 
 
 def test_bad_input_raises_clear_errors():

@@ -83,6 +83,7 @@ from .._pytree import build, is_concrete, pytree_dataclass
 from ..geometry.shapes import CORNER_SIGNS, BentCuboid, Cuboid
 from ..se3 import Pose
 from . import _kernels as K
+from ._grid_jacobian import regular_grid_jacobian
 
 Array = jax.Array
 
@@ -517,6 +518,31 @@ def _jac_kernel(form):
 
 @partial(jax.jit, static_argnums=0)
 def _residuals_and_jacobian(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin):
+    if not isinstance(robot, BentCuboid):  # closed form, structure of arrays (~4x faster)
+        eq, ineq, d_pos, d_quat, d_v, d_lam = regular_grid_jacobian(
+            form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
+        )
+        names = residual_names(robot, form)
+        return SafetyJacobian(
+            residuals=SafetyResiduals(eq=eq, ineq=ineq, names=names),
+            position=d_pos,
+            quaternion=d_quat,
+            curvature=jnp.zeros(eq.shape[:2] + (len(names),)),
+            v=d_v,
+            lam=d_lam,
+            names=names,
+        )
+    return _residuals_and_jacobian_autodiff(
+        form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
+    )
+
+
+@partial(jax.jit, static_argnums=0)
+def _residuals_and_jacobian_autodiff(
+    form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
+):
+    """``jax.jacfwd`` of the single-pair kernels, vmapped (bent robots; the reference
+    for the closed form of regular robots in the tests)."""
     fn = _grid_fn(form, robot, obstacles, _jac_kernel(form))
     res, d_pos, d_quat, d_k, d_v, d_lam = fn(
         robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
