@@ -142,6 +142,8 @@ def test_hock_schittkowski_sqp(name, hessian):
         {"second_order_correction": False},
         {"ls_multipliers": False},
         {"warm_active_set": False},
+        {"merit_memory": 1},
+        {"merit_memory": 4},
     ],
     ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()),
 )
@@ -510,3 +512,35 @@ def test_proximal_weight_grows_from_its_current_level_after_a_short_step():
     for _ in range(40):
         S.update_prox(0.0)
     assert S.prox == pytest.approx(1e2 * S.h_scale)  # capped
+
+
+def test_non_monotone_reference_is_the_largest_recent_merit_at_the_current_penalty():
+    """Grippo-Lampariello-Lucidi test: the Armijo reference is the largest merit of the
+    last ``merit_memory`` iterates, re-weighted with the current penalty; memory 1 is
+    the monotone test (the current merit)."""
+    nlp = NLP(lambda x, p: jnp.sum((x - 1.0) ** 2), 2)
+    cn = compile_nlp(nlp)
+
+    class Pt:  # (f, c_eq, c_in) of an iterate: f, and an l1 violation of 3 or 0
+        def __init__(self, f, viol):
+            self.f, self.ce, self.ci = f, np.array([viol]), np.zeros(0)
+
+    S = _SQP(cn, (), SQPOptions(merit_memory=3), time.perf_counter())
+    S.penalty = 2.0
+    for f, viol in ((50.0, 0.0), (10.0, 3.0), (12.0, 0.0), (8.0, 0.0)):
+        S.remember(Pt(f, viol))
+    # kept: (10, 3), (12, 0) and the current point (8, 0), whose merit is phi0;
+    # (50, 0) has dropped out of the memory
+    assert S.merit_ref(8.0) == 16.0  # 10 + 2 * 3
+    S.penalty = 100.0  # re-weighted with the current penalty
+    assert S.merit_ref(8.0) == 310.0
+    S.penalty = 0.5
+    assert S.merit_ref(8.0) == 12.0
+    S1 = _SQP(cn, (), SQPOptions(merit_memory=1), time.perf_counter())
+    for f in (30.0, 20.0):
+        S1.remember(Pt(f, 0.0))
+    assert S1.merit_ref(20.0) == 20.0
+    with pytest.raises(ValueError, match="merit_memory must be an integer >= 1"):
+        SQPOptions(merit_memory=0)
+    with pytest.raises(ValueError, match="merit_memory"):
+        SQPOptions(merit_memory=2.5)

@@ -57,7 +57,13 @@ term only when :math:`g^\top d > 0`; it guarantees :math:`D\phi \le -0.1\nu(v - 
 ``penalty_update="powell"`` sets :math:`\nu \leftarrow \max(\nu_{req}, (\nu +
 \nu_{req})/2)` (may decrease), ``"monotone"`` only increases it. A rejected full step
 gets one second-order correction (SOC): the QP is re-solved with constants
-:math:`c(x + d) - J d` (Maratos effect).
+:math:`c(x + d) - J d` (Maratos effect). The test is non-monotone (Grippo, Lampariello
+and Lucidi): :math:`\phi(x)` on its right-hand side is replaced by the largest merit,
+at the current penalty, of the last ``merit_memory`` iterates (16 by default). With the
+monotone test (``merit_memory=1``) the paper scenarios' iterates alternated between an
+accepted SOC step and a QP step cut back to 1/16..1/64 (a linear crawl): paper-rigid
+took 140 SQP iterations over its continuation ladder, 55 with memory 16 (same
+optimum to 6e-9 relative); paper-bendable 107 against 68.
 
 **Accuracy / polishing**: OSQP's tolerance is ``qp_eps_factor`` times the KKT error
 (clipped to ``[qp_eps_min, qp_eps_max]``), so it tightens as the iterates converge.
@@ -181,6 +187,10 @@ class SQPOptions:
         backtrack: step reduction factor [0.5].
         min_alpha: smallest step before the line search fails [1e-10].
         second_order_correction: try a SOC when the full step is rejected [True].
+        merit_memory: non-monotone line search (Grippo-Lampariello-Lucidi): a trial
+            point is tested against the largest merit value, at the current penalty,
+            of the current and the ``merit_memory - 1`` previous iterates; 1 is the
+            monotone Armijo test [16].
         ls_multipliers: without ``y0``, start from least-squares multipliers [True].
         polish: polish each QP solution (OSQP polishing, else an exact active-set
             refinement); the polished step is used only if it passes the merit test
@@ -231,6 +241,7 @@ class SQPOptions:
     backtrack: float = 0.5
     min_alpha: float = 1e-10
     second_order_correction: bool = True
+    merit_memory: int = 16
     ls_multipliers: bool = True
     polish: bool = True
     warm_active_set: bool = True
@@ -264,6 +275,14 @@ class SQPOptions:
             raise ValueError("stall_iterations must be a non-negative integer")
         if not 0 < self.backtrack < 1 or not 0 < self.armijo < 0.5:
             raise ValueError("need 0 < backtrack < 1 and 0 < armijo < 0.5")
+        if (
+            isinstance(self.merit_memory, bool)
+            or int(self.merit_memory) != self.merit_memory
+            or self.merit_memory < 1
+        ):
+            raise ValueError(
+                f"merit_memory must be an integer >= 1 (1: monotone), got {self.merit_memory!r}"
+            )
 
 
 # ----------------------------------------------------------------------------------------
@@ -694,6 +713,7 @@ class _SQP:
         self.rho_aug = 0.0
         self.delta_last = 0.0
         self.prox = 0.0
+        self.merit_hist: list[tuple[float, float]] = []  # (f, violation) of recent iterates
         self.h_scale = 1.0  # max(1, max|diag H|) of the raw (unconvexified) Hessian
         self.B = np.eye(n) if opts.hessian == "bfgs" else None
         self.penalty = opts.penalty_init
@@ -1209,6 +1229,16 @@ class _SQP:
             self.prox = self.prox / 4.0 if self.prox > 1e-8 * scale else 0.0
 
     # ------------------------------------------------------------------ line search
+    def remember(self, pt: _Point) -> None:
+        """Record an accepted iterate's (f, l1 violation) for the non-monotone test."""
+        self.merit_hist.append((pt.f, _viol(pt.ce, pt.ci)))
+        del self.merit_hist[: -max(1, self.o.merit_memory)]
+
+    def merit_ref(self, phi0: float) -> float:
+        """Reference merit of the Armijo test: phi0, or the largest recent merit."""
+        past = [f + self.penalty * v for f, v in self.merit_hist[:-1]]
+        return max([phi0, *past])
+
     def merit(self, f: float, ce: np.ndarray, ci: np.ndarray) -> float:
         if not (np.isfinite(f) and _finite(ce, ci)):
             return math.inf
@@ -1243,6 +1273,7 @@ class _SQP:
         o = self.o
         dphi = self.update_penalty(pt, st, v0)
         phi0 = pt.f + self.penalty * v0
+        phi_ref = self.merit_ref(phi0)
         tiny = abs(dphi) <= 1e2 * np.finfo(float).eps * max(1.0, abs(phi0))
         alpha = 1.0
         while True:
@@ -1251,14 +1282,14 @@ class _SQP:
             xt = np.clip(pt.x + alpha * st.d, self.lb, self.ub)
             ft, cet, cit = self.fc(xt)
             phit = self.merit(ft, cet, cit)
-            if phit <= phi0 + o.armijo * alpha * min(dphi, 0.0) or (
+            if phit <= phi_ref + o.armijo * alpha * min(dphi, 0.0) or (
                 tiny
                 and alpha == 1.0
                 and phit <= phi0 + 1e2 * np.finfo(float).eps * max(1.0, abs(phi0))
             ):
                 return alpha, xt, ft, cet, cit, st
             if alpha == 1.0 and o.second_order_correction and st.kind != "el" and np.isfinite(phit):
-                soc = self._soc(pt, st, xt, cet, cit, pvals, Hd, eps, phi0, dphi)
+                soc = self._soc(pt, st, xt, cet, cit, pvals, Hd, eps, phi_ref, dphi)
                 if soc is not None:
                     return soc
             if full_only:
@@ -1277,7 +1308,7 @@ class _SQP:
         pvals: np.ndarray,
         Hd: Any,
         eps: float,
-        phi0: float,
+        phi_ref: float,
         dphi: float,
     ) -> tuple[Any, ...] | None:
         d = xt - pt.x
@@ -1295,7 +1326,7 @@ class _SQP:
             return None
         xs = np.clip(pt.x + cand.d, self.lb, self.ub)
         fs, ces, cis = self.fc(xs)
-        if self.merit(fs, ces, cis) <= phi0 + self.o.armijo * min(dphi, 0.0):
+        if self.merit(fs, ces, cis) <= phi_ref + self.o.armijo * min(dphi, 0.0):
             # keep the multipliers of the original QP, the step of the corrected one
             return 1.0, xs, fs, ces, cis, dataclasses.replace(st, d=xs - pt.x, kind="soc")
         return None
@@ -1562,6 +1593,7 @@ def solve(
             None,
             False,
         )
+    S.remember(pt)
     if o.verbose:
         print(
             f"SQP on '{cnlp.nlp.name}': n={n}, m_eq={S.me}, m_in={S.mi}, "
@@ -1752,6 +1784,7 @@ def solve(
             if o.proximal and S.B is None:
                 S.update_prox(alpha)
             pt = new
+            S.remember(pt)
             k += 1
             extra_delta = 0.0
             tight_qp = False
