@@ -8,8 +8,11 @@ same run on the same points. Compile time is measured separately
 (``jax.jit(f).lower(...).compile()``); run times are medians over repeats.
 
 Prints one JSON object per line: the compile time, the timing of each
-implementation (median, min, max, interquartile range over repeats, points/s), and
-the speed-up jax / numpy. Not a test: nothing is asserted.
+implementation (median, min, max, interquartile range over repeats, points/s), the
+timing of a "memory floor" kernel with the same inputs and outputs and almost no
+arithmetic (what writing the outputs alone costs here), and the speed-up jax / numpy
+with the ceiling numpy / floor that no kernel can pass. Not a test: nothing is
+asserted.
 
     .venv/bin/python benchmarks/geometry.py [--points N] [--repeats R]
 """
@@ -29,6 +32,14 @@ import numpy as np
 
 import lpjax  # noqa: F401  (x64)
 from lpjax.geometry import BentCuboid, Cuboid
+
+
+def _floor_kernel(v):
+    """The least work with the kernel's inputs and outputs: (n, 3) in, (n,) and (n, 3)
+    out, one add and one abs per coordinate. Its run time bounds from below what any
+    jitted level + gradient can take here (the outputs must be written), so
+    numpy_time / floor_time is the highest ratio reachable on this machine."""
+    return jnp.abs(v[:, 0]) + jnp.abs(v[:, 1]) + jnp.abs(v[:, 2]), v + 1.0
 
 
 # ----------------------------------------------------------------------------- numpy peer
@@ -150,12 +161,22 @@ def main() -> None:
         emit({"name": "geometry_level_grad", "impl": "numpy (vectorised)", **head,
               **np_stats, "unit": "s"})  # fmt: skip
 
+        floor = jax.jit(_floor_kernel).lower(pts).compile()
+        jax.block_until_ready(floor(pts))
+        floor_times, _, _, _ = timed_pair(functools.partial(floor, pts), lambda: 0, args.repeats)
+        floor_stats = stats(floor_times, n)
+        emit({"name": "geometry_memory_floor", "impl": "jax.jit(abs-sum, v + 1)", **head,
+              **floor_stats, "unit": "s"})  # fmt: skip
+
         # same answers (so the comparison is of equal work)
         emit(
             {
                 "name": "geometry_level_grad_speedup",
                 **head,
                 "ratio_jax_over_numpy": np_stats["median_s"] / jax_stats["median_s"],
+                "ceiling_ratio_numpy_over_memory_floor": (
+                    np_stats["median_s"] / floor_stats["median_s"]
+                ),
                 "ratio_of_paired_repeats_median": float(np.median(np_times / jax_times)),
                 "target_ratio": 20.0,
                 "max_rel_diff_level": float(

@@ -430,6 +430,9 @@ class Planner:
                 raise ValueError(f"p: expected 2 <= p <= 1000, got {p!r}")
             scenario = _with_p(scenario, p)
         self.scenario = scenario
+        # extra lpjax.solvers.SQPOptions fields for every SQP stage solve (experiments,
+        # e.g. {"merit_memory": 16}); validated by SQPOptions itself
+        self.sqp_options: dict[str, Any] = {}
         pl = scenario.planner
         if collocation is not None:
             if int(collocation) != collocation or collocation < 4:
@@ -664,7 +667,10 @@ class Planner:
         if solver == "sqp":
             from .solvers.sqp import SQPOptions, solve
 
-            opts = SQPOptions(max_iter=max_iter, tol=tol, time_limit=tl, verbose=verbose)
+            opts = SQPOptions(
+                **{"max_iter": max_iter, "tol": tol, "time_limit": tl, "verbose": verbose}
+                | self.sqp_options
+            )
             return solve(cn, x, prm, opts, y0=y0)
         if solver == "ipopt":
             from .solvers.ipopt import IpoptOptions, solve_ipopt

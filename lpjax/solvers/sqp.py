@@ -57,13 +57,18 @@ term only when :math:`g^\top d > 0`; it guarantees :math:`D\phi \le -0.1\nu(v - 
 ``penalty_update="powell"`` sets :math:`\nu \leftarrow \max(\nu_{req}, (\nu +
 \nu_{req})/2)` (may decrease), ``"monotone"`` only increases it. A rejected full step
 gets one second-order correction (SOC): the QP is re-solved with constants
-:math:`c(x + d) - J d` (Maratos effect). The test is non-monotone (Grippo, Lampariello
-and Lucidi): :math:`\phi(x)` on its right-hand side is replaced by the largest merit,
-at the current penalty, of the last ``merit_memory`` iterates (16 by default). With the
-monotone test (``merit_memory=1``) the paper scenarios' iterates alternated between an
-accepted SOC step and a QP step cut back to 1/16..1/64 (a linear crawl): paper-rigid
-took 140 SQP iterations over its continuation ladder, 55 with memory 16 (same
-optimum to 6e-9 relative); paper-bendable 107 against 68.
+:math:`c(x + d) - J d` (Maratos effect).
+
+With ``merit_memory > 1`` the test is non-monotone (Grippo, Lampariello and Lucidi):
+:math:`\phi(x)` on its right-hand side is replaced by the largest merit, at the
+current penalty, of the last ``merit_memory`` iterates. Measured 2026-12-14: with
+the monotone test (the default) the paper scenarios' iterates alternate between an
+accepted SOC step and a QP step cut back to 1/16..1/64 (a linear crawl); with memory 16
+paper-rigid takes 55 SQP iterations over its continuation ladder instead of 140 (same
+optimum to 6e-9 relative) and paper-bendable 68 instead of 107. But from perturbed
+starts memory 16 solved paper-rigid seeds 0..16 15 times (monotone: 16; seed 3 is lost)
+and paper-bendable seeds 0..8, 12, 14, 16 7 times (monotone: also 7 of these 12;
+seeds 14 and 16 are won, 7 and 8 lost), so the monotone test stays the default.
 
 **Accuracy / polishing**: OSQP's tolerance is ``qp_eps_factor`` times the KKT error
 (clipped to ``[qp_eps_min, qp_eps_max]``), so it tightens as the iterates converge.
@@ -190,7 +195,9 @@ class SQPOptions:
         merit_memory: non-monotone line search (Grippo-Lampariello-Lucidi): a trial
             point is tested against the largest merit value, at the current penalty,
             of the current and the ``merit_memory - 1`` previous iterates; 1 is the
-            monotone Armijo test [16].
+            monotone Armijo test [1]. 16 takes the paper scenarios from the straight
+            line in far fewer iterations but solved fewer perturbed starts (module
+            docstring), so it is not the default.
         ls_multipliers: without ``y0``, start from least-squares multipliers [True].
         polish: polish each QP solution (OSQP polishing, else an exact active-set
             refinement); the polished step is used only if it passes the merit test
@@ -241,7 +248,7 @@ class SQPOptions:
     backtrack: float = 0.5
     min_alpha: float = 1e-10
     second_order_correction: bool = True
-    merit_memory: int = 16
+    merit_memory: int = 1
     ls_multipliers: bool = True
     polish: bool = True
     warm_active_set: bool = True
