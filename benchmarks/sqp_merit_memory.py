@@ -5,7 +5,7 @@ For one scenario, solves the continuation ladder (as ``benchmarks/planner.py`` d
 seeded perturbed starts of the robustness benchmark, and prints one JSON line per solve
 (status, objective, SQP iterations, NLP solve seconds). Not a test.
 
-    .venv/bin/python benchmarks/sqp_merit_memory.py paper-rigid --memory 1,16
+    .venv/bin/python benchmarks/sqp_merit_memory.py [paper-rigid] [--memory 1,16]
     .venv/bin/python benchmarks/sqp_merit_memory.py paper-bendable --memory 16 --seeds 0,5,12
 """
 
@@ -25,7 +25,7 @@ from lpjax.scenarios import load_scenario
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("scenario")
+    ap.add_argument("scenario", nargs="?", default="paper-rigid")
     ap.add_argument("--memory", default="1,16", help="comma-separated merit_memory values")
     ap.add_argument("--seeds", default="", help="perturbed starts (default: straight line)")
     a = ap.parse_args(argv)
