@@ -6,8 +6,8 @@ in structure-of-arrays form: every scalar of a pair is its own (T, M) array (nod
 quantities (T, 1), obstacle quantities (1, M)), so every operation is a fused
 elementwise loop over contiguous pairs. The forward-mode version carries the
 eleven tangent directions as a minor axis of length 11 next to coordinate axes of
-length 3 and ran at ~1/8 of the residuals' own rate; this one at about 1/2
-(``benchmarks/clearance.py``, ``safety_jacobian``).
+length 3 and ran at ~1/8 of the residuals' own rate; this one at about 1/3, 1.7-2.3x
+the forward-mode rate (``benchmarks/clearance.py --only jacobian``, 2026-12-14).
 
 With ``A = R_j^T R_t(q)``, ``b = R_j^T (t - t_j)``, ``w = A v + b``,
 ``(N_j, g_j, H_j)`` the obstacle norm, gradient and Hessian at ``w`` and

@@ -518,7 +518,7 @@ def _jac_kernel(form):
 
 @partial(jax.jit, static_argnums=0)
 def _residuals_and_jacobian(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin):
-    if not isinstance(robot, BentCuboid):  # closed form, structure of arrays (~4x faster)
+    if not isinstance(robot, BentCuboid):  # closed form, structure of arrays (1.7-2.3x)
         eq, ineq, d_pos, d_quat, d_v, d_lam = regular_grid_jacobian(
             form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
         )
