@@ -75,10 +75,10 @@ def _hv(h: dict, d: list[Array]) -> list[Array]:
     return [hij(i, 0) * d[0] + hij(i, 1) * d[1] + hij(i, 2) * d[2] for i in range(3)]
 
 
-def _rows(shape_leaf: Array, batched: bool, axis: int) -> list[Array]:
-    """Split a (…, 3) leaf into three arrays broadcasting over the (T, M) grid."""
+def _rows(shape_leaf: Array, axis: int) -> list[Array]:
+    """Split a (3,) or batched (K, 3) leaf into three arrays broadcasting over the grid."""
     x = jnp.asarray(shape_leaf, jnp.float64)
-    if not batched:
+    if x.ndim == 1:
         return [x[..., i].reshape(1, 1) for i in range(3)]
     return [jnp.expand_dims(x[:, i], axis) for i in range(3)]
 
@@ -140,9 +140,9 @@ def _columns(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
     R = [[rr[:, i, j][:, None] for j in range(3)] for i in range(3)]
     dR = [[[drr[:, i, j, k][:, None] for k in range(4)] for j in range(3)] for i in range(3)]
     Ro = [[ro[:, i, j][None, :] for j in range(3)] for i in range(3)]
-    s_r = _rows(robot.half_lengths, jnp.ndim(robot.half_lengths) == 2, 1)
+    s_r = _rows(robot.half_lengths, 1)
     p_r = _scalar(robot.p, 1)
-    s_o = _rows(obstacles.half_lengths, jnp.ndim(obstacles.half_lengths) == 2, 0)
+    s_o = _rows(obstacles.half_lengths, 0)
     p_o = _scalar(obstacles.p, 0)
     vv = [v[..., i] for i in range(3)]
     lam = jnp.asarray(lam, jnp.float64)
@@ -180,9 +180,10 @@ def _columns(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
             dn = [dn[j] + ex[j] for j in range(3)]
         dno = sum(g_o[i] * dw[i] for i in range(3))
         jv = d - 7  # index of the v direction, or negative
+        if jv >= 0:
+            hcol = [h_f[min(i, jv), max(i, jv)] for i in range(3)]  # d g_F / d v_jv
         if form == "multiplier":
             if jv >= 0:
-                hcol = [h_f[min(i, jv), max(i, jv)] for i in range(3)]
                 eq = [dn[i] + lam * hcol[i] for i in range(3)] + [g_f[jv]]
             else:
                 eq = dn + [zero]
@@ -190,7 +191,6 @@ def _columns(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
         else:
             vdn = sum(vv[i] * dn[i] for i in range(3))
             if jv >= 0:
-                hcol = [h_f[min(i, jv), max(i, jv)] for i in range(3)]
                 dvn = vdn + nrm[jv]
                 eq = [dn[i] - hcol[i] * vn - g_f[i] * dvn for i in range(3)] + [g_f[jv]]
                 sign = -dvn

@@ -1239,7 +1239,7 @@ class _SQP:
     def remember(self, pt: _Point) -> None:
         """Record an accepted iterate's (f, l1 violation) for the non-monotone test."""
         self.merit_hist.append((pt.f, _viol(pt.ce, pt.ci)))
-        del self.merit_hist[: -max(1, self.o.merit_memory)]
+        del self.merit_hist[: -self.o.merit_memory]  # validated >= 1
 
     def merit_ref(self, phi0: float) -> float:
         """Reference merit of the Armijo test: phi0, or the largest recent merit."""
