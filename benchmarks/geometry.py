@@ -125,6 +125,8 @@ def main() -> None:
     hl = np.array([2.0, 1.0, 1.0])
     cases = [
         ("Cuboid", Cuboid(hl, 200.0), {"half_lengths": hl.tolist(), "p": 200.0}),
+        # a non-integer p: every power by exp(e log r) (no repeated squaring)
+        ("Cuboid", Cuboid(hl, 200.5), {"half_lengths": hl.tolist(), "p": 200.5}),
         (
             "BentCuboid",
             BentCuboid(hl, 0.3927, 200.0),
@@ -148,9 +150,11 @@ def main() -> None:
 
         run_jax = functools.partial(compiled, shape, pts)
         if name == "Cuboid":
-            run_np = functools.partial(np_lp_level_grad, pts_np, hl, 200.0)
+            run_np = functools.partial(np_lp_level_grad, pts_np, hl, params["p"])
         else:
-            run_np = functools.partial(np_bent_level_grad, pts_np, hl, 0.3927, 200.0)
+            run_np = functools.partial(
+                np_bent_level_grad, pts_np, hl, params["curvature"], params["p"]
+            )
         jax.block_until_ready(run_jax())  # warm-up (allocator, caches)
         run_np()
         jax_times, (lv, gv), np_times, (ln, gn) = timed_pair(run_jax, run_np, args.repeats)

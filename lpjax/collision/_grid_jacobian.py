@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import _config  # noqa: F401  (x64)
+from .. import _fastmath as _fm
 from ..se3 import _quat_to_matrix1
 from ._kernels import _FLOOR
 
@@ -49,9 +50,9 @@ def _lp_all(x: list[Array], s: list[Array], p: Array):
     safe = m > 0
     m_s = jnp.where(safe, m, 1.0)
     r = [jnp.maximum(jnp.where(safe, ai / m_s, 0.5), _FLOOR) for ai in a]
-    la = [jnp.log(ri) for ri in r]
+    la = [_fm.log(ri) for ri in r]
     big_s = jnp.exp(p * la[0]) + jnp.exp(p * la[1]) + jnp.exp(p * la[2])
-    ls_p = jnp.log(big_s) / p
+    ls_p = _fm.log(big_s) / p
     c = jnp.exp(-ls_p)  # m / N
     n = jnp.where(safe, m_s / c, 0.0)
     gm = [jnp.exp((p - 1.0) * (lai - ls_p)) for lai in la]  # q_i^(p-1), q_i = a_i / N

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _config  # noqa: F401  (x64)
+from .. import _fastmath as _fm
 from ..geometry import bent as _bent
 from ..se3 import quat_to_matrix
 
@@ -78,8 +79,8 @@ def _logs(x: Array, sigma: Array, p: Array):
     # m is held constant in derivatives: m * S(a/m)^(1/p) = N(a) for every m > 0.
     m_s = jax.lax.stop_gradient(jnp.where(safe, m, 1.0))
     r = jnp.where(safe, a / m_s, 0.5)
-    la = jnp.log(jnp.maximum(r, _FLOOR))
-    ls = jnp.log(jnp.sum(jnp.exp(p * la)))
+    la = _fm.log(jnp.maximum(r, _FLOOR))
+    ls = _fm.log(jnp.sum(jnp.exp(p * la)))
     return a, m_s, safe, la, ls
 
 

@@ -65,6 +65,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import _config  # noqa: F401  (x64)
+from .. import _fastmath as _fm
 from ..geometry import bent as _bent
 from . import _kernels as K
 
@@ -79,8 +80,8 @@ def curve_consts(p: Array) -> tuple[Array, Array]:
     """(a0, m0) of the hockey-stick chart; a0 = 1 at p = 2 (the curve is then a = m)."""
     big = p > 2.0 + 1e-9
     pp = jnp.where(big, p, 3.0)
-    a0 = jnp.where(big, jnp.exp(-jnp.log(pp - 1.0) / (pp - 2.0)), 1.0)
-    m0 = jnp.where(big, jnp.exp((pp - 1.0) * jnp.log(a0)), 1.0)
+    a0 = jnp.where(big, jnp.exp(-_fm.log(pp - 1.0) / (pp - 2.0)), 1.0)
+    m0 = jnp.where(big, jnp.exp((pp - 1.0) * _fm.log(a0)), 1.0)
     return a0, m0
 
 
@@ -90,7 +91,7 @@ def curve(y: Array, p: Array, a0: Array, m0: Array):
     ay = jnp.abs(y)
     low = ay <= a0
     z = jnp.where(low, ay, m0 + ay - a0)
-    lz = jnp.log(jnp.maximum(z, K._FLOOR))
+    lz = _fm.log(jnp.maximum(z, K._FLOOR))
     e = jnp.exp(jnp.where(low, (p - 1.0) * lz, lz / (p - 1.0)))
     a = jnp.where(low, ay, e)
     m = jnp.where(low, e, z)
@@ -102,7 +103,7 @@ def curve(y: Array, p: Array, a0: Array, m0: Array):
 
 def curve_inv(a: Array, p: Array, a0: Array, m0: Array) -> Array:
     """|y| of a normalised coordinate a >= 0 (inverse of :func:`curve` on the stick)."""
-    m = jnp.exp((p - 1.0) * jnp.log(jnp.maximum(a, K._FLOOR)))
+    m = jnp.exp((p - 1.0) * _fm.log(jnp.maximum(a, K._FLOOR)))
     return jnp.where(a <= a0, a, a0 + m - m0)
 
 
@@ -371,7 +372,7 @@ def _seed_state(u, wt, t, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent, refin
     if bent:
         g = K.tv(_bent.bend_jacobian(u, kappa_r), g)
     kap = -K.dot(n_u, g) / jnp.maximum(K.dot(g, g), 1e-300)
-    lk = jnp.log(jnp.clip(jnp.abs(kap), 1e-8, 1e8))
+    lk = _fm.log(jnp.clip(jnp.abs(kap), 1e-8, 1e8))
     return jnp.concatenate([y_r, y_o, jnp.stack([t, lk])])
 
 

@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import _config  # noqa: F401  (x64)
+from .. import _fastmath as _fm
 
 Array = jax.Array
 
@@ -155,7 +156,7 @@ def _angle_atan2(a, b, r, kappa):
     """Delta_theta / kappa = atan2(b, a) / kappa where kappa != 0 (guarded at R_T = 0)."""
     ok = r > jnp.sqrt(jnp.finfo(jnp.float64).tiny)
     k_safe = jnp.where(kappa == 0, 1.0, kappa)
-    return jnp.arctan2(jnp.where(ok, b, 0.0), jnp.where(ok, a, -1.0)) / k_safe
+    return _fm.atan2(jnp.where(ok, b, 0.0), jnp.where(ok, a, -1.0)) / k_safe
 
 
 def _radial(x, y, a, r, kappa):

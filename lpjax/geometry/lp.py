@@ -23,9 +23,12 @@ S = sum_i r_i^p in [1, n]:
 
 so a point costs one log and one exp per coordinate (r_i^(p-1) = exp((p-1) log r_i),
 r_i^p = r_i^(p-1) r_i) and one log and one exp for S^(1/p), all shared between the
-value and the gradient (:func:`lp_norm_and_grad`). For a scalar integer exponent
-(the paper's even p) r_i^(p-1) is formed by repeated squaring instead (ten
-multiplications, no log or exp; about 1.3x faster end to end on CPU). Zero
+value and the gradient (:func:`lp_norm_and_grad`). The logs are
+:func:`lpjax._fastmath.log` (vectorised; XLA:CPU's float64 log is a scalar libm
+call, 1.7x slower on 3e6 numbers; the fast log made the general-p level + gradient
+1.25-1.4x faster). For a scalar integer exponent (the paper's even p) r_i^(p-1) is
+formed by repeated squaring instead (ten multiplications, no log or exp; still
+faster than the general path with the fast log). Zero
 coordinates are guarded with a double where (no log 0 is formed), and the powers
 carry a custom JVP written with powers (d r^e = e r^(e-1) dr + r^e log r de), so
 derivatives in x, sigma and p are exact, finite and well scaled to every order.
@@ -42,6 +45,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import _config  # noqa: F401  (x64)
+from .. import _fastmath as _fm
 from .._batch import broadcast_batch
 
 Array = jax.Array
@@ -56,14 +60,14 @@ Arrays = tuple[Array, ...]
 def _power1(r: Array, e: Array) -> Array:
     """r^e = exp(e log r) for r >= 0, with the limits at r = 0 (0, 1 or inf)."""
     pos = r > 0
-    power = jnp.exp(e * jnp.log(jnp.where(pos, r, 1.0)))
+    power = jnp.exp(e * _fm.log(jnp.where(pos, r, 1.0)))
     return jnp.where(pos, power, jnp.where(e > 0, 0.0, jnp.where(e == 0, 1.0, jnp.inf)))
 
 
 def _log_r(r: Array) -> Array:
     """log r where r > 0, and 0 at r = 0 (where r^e log r -> 0 multiplies it)."""
     pos = r > 0
-    return jnp.where(pos, jnp.log(jnp.where(pos, r, 1.0)), 0.0)
+    return jnp.where(pos, _fm.log(jnp.where(pos, r, 1.0)), 0.0)
 
 
 # Integer exponents below 2^_INT_BITS (the paper's even p, and p - 1, p - 2 for them)
@@ -168,7 +172,7 @@ def _parts(x: Array, sigma: Array, p: Array):
     big_s = rp[0]
     for rpi in rp[1:]:
         big_s = big_s + rpi
-    q = jnp.exp(jnp.log(big_s) / p)  # S^(1/p) = N / m, in [1, n^(1/p)]
+    q = jnp.exp(_fm.log(big_s) / p)  # S^(1/p) = N / m, in [1, n^(1/p)]
     nan = jnp.isnan(m)
     return xs, ss, m_safe, safe, nan, rp, rpm1, big_s, q
 
