@@ -46,7 +46,6 @@ Array = jax.Array
 _LN2_HI = float(np.frombuffer(np.array([np.log(2.0)]).view(np.uint64) & ~np.uint64(2**32 - 1),
                               dtype=np.float64)[0])  # fmt: skip
 _LN2_LO = float(np.float64(np.log(np.longdouble(2)) - np.longdouble(_LN2_HI)))
-_MIN_NORMAL = float(np.finfo(np.float64).tiny)
 _SQRT2 = float(np.sqrt(2.0))
 # 2 atanh(s) = 2 s + sum_{k>=1} 2 s^(2k+1) / (2k+1): coefficients of s^2, s^4, ...
 _ATANH = tuple(2.0 / (2 * k + 1) for k in range(1, 12))
@@ -54,7 +53,7 @@ _ATANH = tuple(2.0 / (2 * k + 1) for k in range(1, 12))
 _ATAN = tuple((-1.0) ** k / (2 * k + 1) for k in range(1, 13))
 _TAN_PI_8 = float(np.sqrt(2.0) - 1.0)
 _PI = float(np.pi)
-_PI_LO = float(np.float64(np.longdouble(np.pi) - np.longdouble(np.float64(np.pi))))
+_PI_LO = 1.2246467991473532e-16  # pi - float64(pi)
 _PI_2, _PI_2_LO = 0.5 * _PI, 0.5 * _PI_LO
 _PI_4, _PI_4_LO = 0.25 * _PI, 0.25 * _PI_LO
 
