@@ -25,10 +25,11 @@ so a point costs one log and one exp per coordinate (r_i^(p-1) = exp((p-1) log r
 r_i^p = r_i^(p-1) r_i) and one log and one exp for S^(1/p), all shared between the
 value and the gradient (:func:`lp_norm_and_grad`). The logs are
 :func:`lpjax._fastmath.log` (vectorised; XLA:CPU's float64 log is a scalar libm
-call, 1.7x slower on 3e6 numbers; the fast log made the general-p level + gradient
-1.25-1.4x faster). For a scalar integer exponent (the paper's even p) r_i^(p-1) is
-formed by repeated squaring instead (ten multiplications, no log or exp; still
-faster than the general path with the fast log). Zero
+call, 1.7x slower on 3e6 numbers; the fast log made the level + gradient at
+p = 200.5 1.1-1.3x faster, benchmarks/geometry.py on an idle machine). For a scalar
+integer exponent (the paper's even p) r_i^(p-1) is formed by repeated squaring
+instead (ten multiplications, no log or exp; still faster than the general path
+with the fast log). Zero
 coordinates are guarded with a double where (no log 0 is formed), and the powers
 carry a custom JVP written with powers (d r^e = e r^(e-1) dr + r^e log r de), so
 derivatives in x, sigma and p are exact, finite and well scaled to every order.
