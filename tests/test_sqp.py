@@ -544,3 +544,39 @@ def test_non_monotone_reference_is_the_largest_recent_merit_at_the_current_penal
         SQPOptions(merit_memory=0)
     with pytest.raises(ValueError, match="merit_memory"):
         SQPOptions(merit_memory=2.5)
+
+
+def test_active_set_refinement_gives_up_early_on_a_churning_working_set(monkeypatch):
+    """From a start whose working set changes in more rows at every step the exact
+    refinement returns None after a few factorisations instead of 15."""
+    import scipy.sparse.linalg as spla
+
+    from lpjax.solvers import sqp as sqp_mod
+
+    rng = np.random.default_rng(3)
+    n, m = 60, 200
+    P = sp.csc_matrix(np.eye(n))
+    A = sp.csc_matrix(rng.standard_normal((m, n)))
+    q = rng.standard_normal(n)
+    lo = -np.abs(rng.standard_normal(m)) * 0.1
+    hi = np.full(m, 1e30)
+    calls = []
+    real = spla.splu
+    monkeypatch.setattr(spla, "splu", lambda *a, **k: calls.append(1) or real(*a, **k))
+    # a start with every multiplier wrong (each row claims its bound): churns
+    x0 = 10.0 * rng.standard_normal(n)
+    y0 = -np.ones(m)
+    out = sqp_mod._active_set_refine(P, q, A, lo, hi, x0, y0)
+    n_churn = len(calls)
+    # the same QP from OSQP's solution converges in a few steps and verifies
+    calls.clear()
+    import osqp
+
+    s = osqp.OSQP()
+    s.setup(sp.triu(P, format="csc"), q, A, lo, hi, verbose=False, eps_abs=1e-8, eps_rel=1e-8)
+    r = s.solve(raise_error=False)
+    ok = sqp_mod._active_set_refine(P, q, A, lo, hi, r.x, r.y)
+    assert ok is not None
+    np.testing.assert_allclose(ok[0], r.x, atol=1e-5)
+    assert out is None or np.allclose(out[0], ok[0], atol=1e-8)
+    assert n_churn < 15

@@ -367,7 +367,13 @@ def _active_set_refine(
     :math:`[P, A_W^\top; A_W, -\epsilon I]` (sparse LU, tiny dual regularisation for
     dependent rows, five steps of iterative refinement) until the working set repeats.
     The result is returned only if it verifies (stationarity, feasibility and
-    complementarity to ~1e-9 relative); otherwise None.
+    complementarity to ~1e-9 relative); otherwise None. The iteration is abandoned
+    (None) as soon as the working set changes in more than ``max(32, 2 x)`` rows, or in
+    more than 64 and at least ``x`` (``x`` the previous step's change): from a start
+    outside its region of convergence the full Newton steps make it churn (hundreds of
+    rows changing every step, never settling; 6 of 25 refinements sampled on
+    paper-bendable, 2026-12-14), whereas a converging run changes fewer rows every
+    step. Such a start cost 15 factorisations (~150 ms there) before, now 2-4.
     """
     import scipy.sparse.linalg as spla
 
@@ -381,6 +387,7 @@ def _active_set_refine(
     # dual regularisation small against the Schur complement A P^-1 A^T ~ 1/|P|
     reg = 1e-10 / (1.0 + float(np.max(np.abs(P.diagonal()), initial=0.0)))
     W_prev: np.ndarray | None = None
+    changed_prev = m  # rows whose working-set membership changed in the last step
     # KKT assembly from triplets (sp.bmat per working set cost ~2 ms a call)
     Pc = sp.coo_matrix(P)
     Ar = sp.csr_matrix(A)
@@ -389,8 +396,13 @@ def _active_set_refine(
         lo = eq | (fl & (y + (ax - l) < 0))
         up = ~lo & fu & (y + (ax - u) > 0)
         W = lo | up
-        if W_prev is not None and np.array_equal(W, W_prev):
-            break
+        if W_prev is not None:
+            changed = int(np.count_nonzero(W != W_prev))
+            if changed == 0:
+                break
+            if changed > max(32, 2 * changed_prev) or changed_prev <= changed > 64:
+                return None  # churning: not converging from this start
+            changed_prev = changed
         W_prev = W
         AW = Ar[np.flatnonzero(W)].tocoo()
         k = AW.shape[0]
