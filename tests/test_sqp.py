@@ -144,6 +144,8 @@ def test_hock_schittkowski_sqp(name, hessian):
         {"warm_active_set": False},
         {"merit_memory": 1},
         {"merit_memory": 4},
+        {"globalization": "filter"},
+        {"globalization": "filter", "second_order_correction": False},
     ],
     ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()),
 )
@@ -544,6 +546,53 @@ def test_non_monotone_reference_is_the_largest_recent_merit_at_the_current_penal
         SQPOptions(merit_memory=0)
     with pytest.raises(ValueError, match="merit_memory"):
         SQPOptions(merit_memory=2.5)
+
+
+@pytest.mark.parametrize("hessian", ["exact", "bfgs"])
+@pytest.mark.parametrize("name", list(_HS))
+def test_hock_schittkowski_with_the_filter_line_search(name, hessian):
+    nlp, x0, xs, fs = _HS[name]
+    r = solve(nlp, np.array(x0), options=SQPOptions(hessian=hessian, globalization="filter"))
+    assert r.status is Status.SOLVED, r.message
+    np.testing.assert_allclose(r.x, xs, rtol=0, atol=_X_TOL.get(name, 1e-6))
+    assert abs(r.f - fs) <= 1e-6
+    assert r.kkt.satisfied(1e-6)
+
+
+def test_filter_acceptance_rules():
+    """Waechter-Biegler acceptance: a trial point must not be dominated by a filter
+    entry; it must cut theta or f by a margin of theta_k (h-type, which adds the
+    current point to the filter), or, for a descent step at a nearly feasible point
+    whose predicted decrease dominates theta (switching condition), satisfy Armijo
+    (f-type, filter unchanged); theta above theta_max is never accepted."""
+    nlp = NLP(lambda x, p: jnp.sum((x - 1.0) ** 2), 2)
+    S = _SQP(compile_nlp(nlp), (), SQPOptions(globalization="filter"), time.perf_counter())
+    S.start_filter(2.0)
+    assert (S.theta_max, S.theta_min) == (2e4, 2e-4)
+    S.filter = [(1.0, 10.0)]
+    # dominated by the entry (theta >= 1 and f >= 10): rejected whatever the progress
+    assert S._filter_test(10.5, 1.5, 20.0, 3.0, -1.0, 1.0) == (False, False)
+    # not dominated, theta cut by the margin: an h-type acceptance
+    assert S._filter_test(12.0, 0.5, 11.0, 0.6, 5.0, 1.0) == (True, False)
+    # not dominated but neither theta nor f reduced enough w.r.t. the current point
+    assert S._filter_test(11.0 - 1e-9, 0.6, 11.0, 0.6, 5.0, 1.0) == (False, False)
+    # f reduced by more than gamma_f * theta_k: accepted (h-type: no switching, gd > 0)
+    assert S._filter_test(10.9, 0.6, 11.0, 0.6, 5.0, 1.0) == (True, False)
+    # theta above theta_max
+    assert S._filter_test(-1e9, 3e4, 0.0, 1.0, -1.0, 1.0) == (False, False)
+    # switching condition at a nearly feasible point: Armijo decides (f-type)
+    S.filter = []
+    assert S._filter_test(5.0 - 1e-3, 0.0, 5.0, 1e-6, -1.0, 1.0) == (True, True)
+    assert S._filter_test(5.0 - 1e-6, 0.0, 5.0, 1e-6, -1.0, 1.0) == (False, True)
+    # accepting an h-type step adds ((1 - g) theta_k, f_k - g theta_k), dropping the
+    # entries it dominates
+    S.filter = [(2.0, 20.0), (0.1, 30.0)]
+    S._accept_filter(False, 10.0, 1.0)
+    assert S.filter == [(0.1, 30.0), (1.0 - 1e-5, 10.0 - 1e-5)]
+    S._accept_filter(True, 0.0, 0.0)  # f-type: unchanged
+    assert len(S.filter) == 2
+    with pytest.raises(ValueError, match="globalization must be 'merit' or 'filter'"):
+        SQPOptions(globalization="trust-region")
 
 
 def test_active_set_refinement_gives_up_early_on_a_churning_working_set(monkeypatch):

@@ -70,6 +70,28 @@ starts memory 16 solved paper-rigid seeds 0..16 15 times (monotone: 16; seed 3 i
 and paper-bendable seeds 0..8, 12, 14, 16 7 times (monotone: also 7 of these 12;
 seeds 14 and 16 are won, 7 and 8 lost), so the monotone test stays the default.
 
+**Filter line search** (``globalization="filter"``; what :func:`lpjax.plan` uses): the
+line search of IPOPT (Waechter and Biegler, Math. Program. 106, 2006) on the SQP step,
+with :math:`\theta = \|c_E\|_1 + \|\min(c_I, 0)\|_1`. A trial point
+:math:`x + \alpha d` is accepted when it is not dominated by a filter entry
+:math:`(\theta_j, f_j)` (:math:`\theta \ge \theta_j` and :math:`f \ge f_j`), has
+:math:`\theta \le \theta_{max} = 10^4 \max(1, \theta_0)`, and either (f-type) the
+switching condition :math:`g^\top d < 0`, :math:`\alpha (-g^\top d)^{2.3} > \theta_k^{1.1}`
+holds at a nearly feasible point (:math:`\theta_k \le 10^{-4} \max(1, \theta_0)`) and
+Armijo holds for f, or (h-type) :math:`\theta \le (1 - 10^{-5})\theta_k` or
+:math:`f \le f_k - 10^{-5}\theta_k`; h-type steps add
+:math:`((1 - 10^{-5})\theta_k, f_k - 10^{-5}\theta_k)` to the filter. A rejected full step
+with :math:`\theta \ge \theta_k` gets one SOC. Below IPOPT's minimal step the l1 merit
+line search above is the restoration step (and the filter is emptied). There is no
+penalty parameter to steer, so the alternation of SOC steps and cut-back QP steps that
+the merit test causes on the paper scenarios does not arise: measured 2026-12-14 from
+the same starts, paper-rigid 59 SQP iterations over its continuation ladder instead of
+140 (2.2 s against 7.0 s), paper-bendable 73 instead of 107; from 20 perturbed starts
+(``benchmarks/planner.py`` robustness) paper-rigid solved 19 with 109-267 iterations
+(merit: 19 with 295-1048); the one it lost is solved by the planner's fallback to the
+merit line search (:meth:`lpjax.planner.Planner.run_stage`). On HS7 it takes 34
+iterations against 8 (an excursion to large infeasibility that theta_max allows).
+
 **Accuracy / polishing**: OSQP's tolerance is ``qp_eps_factor`` times the KKT error
 (clipped to ``[qp_eps_min, qp_eps_max]``), so it tightens as the iterates converge.
 With ``polish=True`` each QP is solved first without polishing; then OSQP's
@@ -198,6 +220,11 @@ class SQPOptions:
             monotone Armijo test [1]. 16 takes the paper scenarios from the straight
             line in far fewer iterations but solved fewer perturbed starts (module
             docstring), so it is not the default.
+        globalization: ``"merit"`` (the l1 merit line search above) or ``"filter"``
+            (the filter line search of Waechter and Biegler, as in IPOPT: a trial point
+            is accepted when it reduces the violation or the objective enough and is
+            not dominated by a filter entry; the merit line search serves as its
+            restoration step) ["merit"].
         ls_multipliers: without ``y0``, start from least-squares multipliers [True].
         polish: polish each QP solution (OSQP polishing, else an exact active-set
             refinement); the polished step is used only if it passes the merit test
@@ -249,6 +276,7 @@ class SQPOptions:
     min_alpha: float = 1e-10
     second_order_correction: bool = True
     merit_memory: int = 1
+    globalization: str = "merit"
     ls_multipliers: bool = True
     polish: bool = True
     warm_active_set: bool = True
@@ -278,6 +306,10 @@ class SQPOptions:
             raise ValueError("penalty_update must be 'powell' or 'monotone'")
         if self.multiplier_step not in ("auto", "full", "alpha"):
             raise ValueError("multiplier_step must be 'auto', 'full' or 'alpha'")
+        if self.globalization not in ("merit", "filter"):
+            raise ValueError(
+                f"globalization must be 'merit' or 'filter', got {self.globalization!r}"
+            )
         if self.stall_iterations < 0 or int(self.stall_iterations) != self.stall_iterations:
             raise ValueError("stall_iterations must be a non-negative integer")
         if not 0 < self.backtrack < 1 or not 0 < self.armijo < 0.5:
@@ -733,6 +765,9 @@ class _SQP:
         self.delta_last = 0.0
         self.prox = 0.0
         self.merit_hist: list[tuple[float, float]] = []  # (f, violation) of recent iterates
+        self.filter: list[tuple[float, float]] = []  # (theta, f) entries, margins included
+        self.theta_max = math.inf  # set from the first iterate (filter line search)
+        self.theta_min = 0.0
         self.h_scale = 1.0  # max(1, max|diag H|) of the raw (unconvexified) Hessian
         self.B = np.eye(n) if opts.hessian == "bfgs" else None
         self.penalty = opts.penalty_init
@@ -741,6 +776,7 @@ class _SQP:
             "qp": 0,
             "elastic": 0,
             "soc": 0,
+            "filter_fallback": 0,
             "polished": 0,
             "lp": 0,
             "qp_iter": 0,
@@ -1350,6 +1386,135 @@ class _SQP:
             return 1.0, xs, fs, ces, cis, dataclasses.replace(st, d=xs - pt.x, kind="soc")
         return None
 
+    # ------------------------------------------------------------------ filter
+    # IPOPT's constants (Waechter and Biegler 2006, section 2.3)
+    _GAMMA_THETA = 1e-5
+    _GAMMA_F = 1e-5
+    _S_THETA = 1.1
+    _S_PHI = 2.3
+    _DELTA_SW = 1.0
+    _GAMMA_ALPHA = 0.05
+
+    def start_filter(self, theta0: float) -> None:
+        self.filter = []
+        self.theta_max = 1e4 * max(1.0, theta0)
+        self.theta_min = 1e-4 * max(1.0, theta0)
+
+    def _filter_test(
+        self, ft: float, tht: float, f0: float, th0: float, gd: float, alpha: float
+    ) -> tuple[bool, bool]:
+        """(accepted, f-type) for a trial point (f, theta) from (f0, th0), step alpha."""
+        if not (np.isfinite(ft) and np.isfinite(tht)) or tht > self.theta_max:
+            return False, False
+        if any(tht >= th_j and ft >= f_j for th_j, f_j in self.filter):
+            return False, False
+        switching = gd < 0 and alpha * (-gd) ** self._S_PHI > self._DELTA_SW * th0**self._S_THETA
+        armijo = ft <= f0 + self.o.armijo * alpha * gd
+        if switching and th0 <= self.theta_min:
+            return armijo, True
+        ok = tht <= (1.0 - self._GAMMA_THETA) * th0 or ft <= f0 - self._GAMMA_F * th0
+        return ok, bool(switching and armijo)
+
+    def filter_line_search(
+        self,
+        pt: _Point,
+        st: _Step,
+        v0: float,
+        pvals: np.ndarray,
+        Hd: Any,
+        eps: float,
+        full_only: bool = False,
+    ) -> tuple[Any, ...] | None:
+        """Filter line search (``globalization="filter"``); None when it fails.
+
+        Backtracks from the full step until the trial point is acceptable to the filter
+        and makes sufficient progress in the violation theta or the objective (or, when
+        the step is a descent direction of f that dominates theta and theta is small,
+        the Armijo condition on f: an f-type step). Steps that are not f-type add
+        ``((1 - gamma_theta) theta_k, f_k - gamma_f theta_k)`` to the filter. A rejected
+        full step gets one second-order correction. It fails below IPOPT's minimal
+        step ``alpha_min``; the caller then takes the merit line search (restoration).
+        """
+        o = self.o
+        self.update_penalty(pt, st, v0)  # kept current for the fallback and the table
+        gd = float(pt.g @ st.d)
+        f0, th0 = pt.f, v0
+        ga, gth, gf = self._GAMMA_ALPHA, self._GAMMA_THETA, self._GAMMA_F
+        if gd < 0:
+            terms = [gth, gf * th0 / -gd]
+            if th0 > 0:
+                terms.append(self._DELTA_SW * th0**self._S_THETA / (-gd) ** self._S_PHI)
+            alpha_min = ga * min(terms)
+        else:
+            alpha_min = ga * gth
+        alpha_min = max(alpha_min, o.min_alpha)
+        alpha = 1.0
+        while True:
+            if self.remaining() <= 0:
+                raise _Failure(Status.TIME_LIMIT, "time limit reached in the line search")
+            xt = np.clip(pt.x + alpha * st.d, self.lb, self.ub)
+            ft, cet, cit = self.fc(xt)
+            tht = _viol(cet, cit) if _finite(cet, cit) else math.inf
+            ok, ftype = self._filter_test(ft, tht, f0, th0, gd, alpha)
+            if ok:
+                self._accept_filter(ftype, f0, th0)
+                return alpha, xt, ft, cet, cit, st
+            if (
+                alpha == 1.0
+                and o.second_order_correction
+                and st.kind != "el"
+                and np.isfinite(tht)
+                and tht >= th0
+            ):
+                soc = self._filter_soc(pt, st, xt, cet, cit, pvals, Hd, eps, gd)
+                if soc is not None:
+                    return soc
+            if full_only:
+                return None
+            alpha *= o.backtrack
+            if alpha < alpha_min:
+                return None
+
+    def _accept_filter(self, ftype: bool, f0: float, th0: float) -> None:
+        if not ftype:
+            entry = ((1.0 - self._GAMMA_THETA) * th0, f0 - self._GAMMA_F * th0)
+            # drop the entries the new one dominates
+            self.filter = [e for e in self.filter if not (e[0] >= entry[0] and e[1] >= entry[1])]
+            self.filter.append(entry)
+
+    def _filter_soc(
+        self,
+        pt: _Point,
+        st: _Step,
+        xt: np.ndarray,
+        cet: np.ndarray,
+        cit: np.ndarray,
+        pvals: np.ndarray,
+        Hd: Any,
+        eps: float,
+        gd: float,
+    ) -> tuple[Any, ...] | None:
+        d = xt - pt.x
+        try:
+            s_u, s_p, _ = self.solve_qp(pt, pvals, Hd, eps, cet - pt.Je @ d, cit - pt.Ji @ d)
+        except _Failure as e:
+            if e.status is Status.TIME_LIMIT:
+                raise
+            return None
+        self.counts["soc"] += 1
+        cand = s_p if s_p is not None else s_u
+        if cand is None:
+            return None
+        xs = np.clip(pt.x + cand.d, self.lb, self.ub)
+        fs, ces, cis = self.fc(xs)
+        ths = _viol(ces, cis) if _finite(ces, cis) else math.inf
+        v0 = _viol(pt.ce, pt.ci)
+        ok, ftype = self._filter_test(fs, ths, pt.f, v0, gd, 1.0)
+        if not ok:
+            return None
+        self._accept_filter(ftype, pt.f, v0)
+        return 1.0, xs, fs, ces, cis, dataclasses.replace(st, d=xs - pt.x, kind="soc")
+
     # ------------------------------------------------------------------ multipliers
     def ls_multipliers(
         self, pt: _Point, like: _Step | None = None, cap: float = 1e3
@@ -1613,6 +1778,7 @@ def solve(
             False,
         )
     S.remember(pt)
+    S.start_filter(_viol(pt.ce, pt.ci))
     if o.verbose:
         print(
             f"SQP on '{cnlp.nlp.name}': n={n}, m_eq={S.me}, m_in={S.mi}, "
@@ -1734,7 +1900,16 @@ def solve(
                     continue
                 pen_before = S.penalty
                 full_only = cand.kind == "pol"  # polished: accepted only at the full step
-                res = S.line_search(pt, cand, v0, pvals, Hd, eps, full_only)
+                if o.globalization == "filter":
+                    res = S.filter_line_search(pt, cand, v0, pvals, Hd, eps, full_only)
+                    if res is None and not full_only:
+                        # restoration: the l1 merit line search, then a fresh filter
+                        res = S.line_search(pt, cand, v0, pvals, Hd, eps)
+                        if res is not None:
+                            S.counts["filter_fallback"] += 1
+                            S.filter = []
+                else:
+                    res = S.line_search(pt, cand, v0, pvals, Hd, eps, full_only)
                 if res is not None:
                     if cand.kind == "pol":
                         S.counts["polished"] += 1
