@@ -301,3 +301,51 @@ def test_switched_off_pairs_pin_their_auxiliaries(which, request):
         _check_jacobians_fd(cn, x, off_prm, rng.standard_normal(x.size))
     with pytest.raises(ValueError, match="active"):
         tr.default_params(p=p, active=active)
+
+
+def test_closest_point_repair_puts_points_on_the_surface_with_least_squares_multipliers():
+    """trajectory.initial.closest_points keeps the (point, multiplier) pairs that are on
+    the robot surface with a positive multiplier; every other pair gets the surface
+    point towards the obstacle centre (checked with a numpy Lp norm: for a Cuboid that
+    is c / ||c||_{p, sigma}) and the least-squares multiplier of n + lam grad F = 0,
+    floored at 1e-3."""
+    from lpjax.trajectory.initial import closest_points
+
+    sc = load_scenario("cluttered-room")  # several obstacles, rigid robot
+    tr = Transcription(sc, collocation=9, control_points=8, p_min=4)
+    g = tr.straight_line()
+    rng = np.random.default_rng(5)
+    N, M = tr.n_nodes, tr.n_obs
+    p = 6.0
+    rob = tr.robot_shape(0.0, jnp.asarray(p))
+    hl = np.asarray(rob.half_lengths)
+    V = rng.standard_normal((N, M, 3))
+    V /= (np.sum(np.abs(V / hl) ** p, axis=-1, keepdims=True)) ** (1 / p)  # on F = 1
+    L = rng.uniform(0.1, 2.0, (N, M))
+    bad = rng.random((N, M)) < 0.5
+    L[bad & (rng.random((N, M)) < 0.5)] = -1.0  # wrong sign
+    V[bad & (L > 0)] *= 1.5  # off the surface
+    V2, L2 = closest_points(tr, g, p, {"point": V, "multiplier": L})
+    keep = ~bad
+    np.testing.assert_array_equal(V2[keep], V[keep])
+    np.testing.assert_array_equal(L2[keep], L[keep])
+    s = tr.sample(g, tr.tau)
+    for i, j in zip(*np.nonzero(bad), strict=True):
+        R = quat_to_matrix(jnp.asarray(s["quaternion"][i]))
+        obs, opose = tr.obstacle(int(j), jnp.asarray(min(p, tr._obs[j]["p"])))
+        c = np.asarray(R).T @ (np.asarray(opose.position) - s["position"][i])
+        if np.linalg.norm(c) < 1e-9:  # coincident centres: the documented +x direction
+            c = np.array([1.0, 0.0, 0.0])
+        expect = c / np.sum(np.abs(c / hl) ** p) ** (1 / p)
+        np.testing.assert_allclose(V2[i, j], expect, rtol=1e-12, atol=1e-12)
+        gf = np.asarray(rob.grad(jnp.asarray(V2[i, j])))
+        w = np.asarray(quat_to_matrix(opose.quaternion)).T @ (
+            np.asarray(R) @ V2[i, j] + s["position"][i] - np.asarray(opose.position)
+        )
+        n = (
+            np.asarray(R).T
+            @ np.asarray(quat_to_matrix(opose.quaternion))
+            @ np.asarray(obs.grad(jnp.asarray(w)))
+        )
+        lam = -(n @ gf) / (gf @ gf)
+        np.testing.assert_allclose(L2[i, j], max(lam, 1e-3), rtol=1e-10)

@@ -33,6 +33,7 @@ r"""Initial guesses for the planning NLP, without help from the user.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from typing import Any
@@ -46,6 +47,7 @@ from .. import _config  # noqa: F401  (x64)
 from .._pytree import build
 from ..geometry.bent import bend
 from ..geometry.lp import lp_norm
+from ..geometry.shapes import BentCuboid, Cuboid
 from ..se3 import Pose, quat_conjugate, quat_normalize, quat_rotate
 from .transcription import SplineGuess, Transcription
 
@@ -308,6 +310,54 @@ def _penalty_runner(
     return opt.init, block, final
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _surface_points(
+    bendable: bool,
+    hl: Array,
+    kappa: Array,
+    p: Array,
+    pos: Array,
+    quat: Array,
+    obs_hl: Array,
+    obs_p: Array,
+    obs_pos: Array,
+    obs_quat: Array,
+    V: Array,
+    L: Array,
+) -> tuple[Array, Array]:
+    """:func:`closest_points` over every (node, obstacle) pair at once: (V, L)."""
+
+    def robot(k: Array) -> Any:
+        if bendable:
+            return build(BentCuboid, half_lengths=hl, curvature=k, p=p)
+        return build(Cuboid, half_lengths=hl, p=p)
+
+    def pair(k, t, q, ohl, op, ot, oq, v, lam):
+        rob = robot(k)
+        pose = build(Pose, position=t, quaternion=q)
+        opose = build(Pose, position=ot, quaternion=oq)
+        obs = build(Cuboid, half_lengths=ohl, p=op)
+        f = rob.level(v)
+        keep = jnp.isfinite(f) & (jnp.abs(f - 1.0) <= 1e-6) & (lam > 0)
+        c_o = pose.apply_inverse(ot)
+        c_o = jnp.where(jnp.linalg.norm(c_o) < 1e-9, jnp.array([1.0, 0.0, 0.0]), c_o)
+
+        def radial(_, vi):  # radial scaling onto F = 1 (exact at once for a Cuboid)
+            return vi / rob.level(vi)
+
+        vi = jax.lax.fori_loop(0, 30, radial, c_o)
+        gf = rob.grad(vi)
+        w = opose.apply_inverse(pose.apply(vi))
+        n = pose.rotate_inverse(opose.rotate(obs.grad(w)))
+        li = -jnp.dot(n, gf) / jnp.maximum(jnp.dot(gf, gf), 1e-300)
+        return jnp.where(keep, v, vi), jnp.where(keep, lam, li)
+
+    over_obs = jax.vmap(pair, in_axes=(None, None, None, 0, 0, 0, 0, 0, 0))
+    return jax.vmap(over_obs, in_axes=(0, 0, 0, None, None, None, None, 0, 0))(
+        kappa, pos, quat, obs_hl, obs_p, obs_pos, obs_quat, V, L
+    )
+
+
 def closest_points(
     tr: Transcription, guess: SplineGuess, p: float, cl: dict[str, np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -329,30 +379,23 @@ def closest_points(
     V = np.array(cl["point"], dtype=np.float64)
     L = np.array(cl["multiplier"], dtype=np.float64)
     pr = jnp.asarray(min(p, tr.scenario.robot.shape.p))
-    for j in range(tr.n_obs):
-        obs, opose = tr.obstacle(j, jnp.asarray(min(p, tr._obs[j]["p"])))
-        for i in range(tr.n_nodes):
-            rob = tr.robot_shape(float(s["curvature"][i]) if tr.bendable else 0.0, pr)
-            f = float(rob.level(jnp.asarray(V[i, j])))
-            if np.isfinite(f) and abs(f - 1.0) <= 1e-6 and L[i, j] > 0:
-                continue
-            pose = build(
-                Pose,
-                position=jnp.asarray(s["position"][i]),
-                quaternion=jnp.asarray(s["quaternion"][i]),
-            )
-            c_o = np.asarray(pose.apply_inverse(opose.position))
-            if np.linalg.norm(c_o) < 1e-9:
-                c_o = np.array([1.0, 0.0, 0.0])
-            vi = c_o
-            for _ in range(30):  # radial scaling onto F = 1 (exact at once for a Cuboid)
-                fv = float(rob.level(jnp.asarray(vi)))
-                if abs(fv - 1.0) < 1e-12:
-                    break
-                vi = vi / fv
-            gf = np.asarray(rob.grad(jnp.asarray(vi)))
-            w = opose.apply_inverse(pose.apply(jnp.asarray(vi)))
-            n = np.asarray(pose.rotate_inverse(opose.rotate(obs.grad(w))))
-            V[i, j] = vi
-            L[i, j] = -float(n @ gf) / max(float(gf @ gf), 1e-300)
+    kappa = np.asarray(s["curvature"], np.float64) if tr.bendable else np.zeros(tr.n_nodes)
+    obs = [tr.obstacle(j, jnp.asarray(min(p, tr._obs[j]["p"]))) for j in range(tr.n_obs)]
+    # one jitted call for all pairs (a Python loop of eager calls per pair took
+    # 1.2-1.9 s per continuation stage of paper-rigid)
+    V, L = _surface_points(
+        tr.bendable,
+        tr.robot_shape(0.0, pr).half_lengths,
+        jnp.asarray(kappa),
+        pr,
+        jnp.asarray(s["position"], jnp.float64),
+        jnp.asarray(s["quaternion"], jnp.float64),
+        jnp.stack([o.half_lengths for o, _ in obs]),
+        jnp.stack([jnp.asarray(o.p, jnp.float64) for o, _ in obs]),
+        jnp.stack([pose.position for _, pose in obs]),
+        jnp.stack([pose.quaternion for _, pose in obs]),
+        jnp.asarray(V),
+        jnp.asarray(L),
+    )
+    V, L = np.array(V), np.array(L)
     return V, np.maximum(L, 1e-3)
