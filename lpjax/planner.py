@@ -136,6 +136,13 @@ _STATUS = {
 #: see :func:`plan`).
 MAX_RESOLVES = 3
 
+#: Line search of the stage solves: the filter (IPOPT's), with the l1 merit line
+#: search as the fallback for a stage the filter does not solve (:meth:`Planner.run_stage`).
+#: Measured 2026-12-14 from the same starts: paper-rigid 59 SQP iterations over the
+#: ladder instead of 140, paper-bendable 73 instead of 107; perturbed starts in the
+#: module docstring.
+STAGE_GLOBALIZATION = "filter"
+
 #: SQP iterations of one solve before the proximal term is re-centred (a solve that
 #: has not converged by then creeps: see :func:`plan`); ``planner.max_iterations``
 #: bounds the stage's iterations over all its solves.
@@ -655,8 +662,13 @@ class Planner:
         time_limit: float = math.inf,
         max_iter: int | None = None,
         tol: float | None = None,
+        globalization: str | None = None,
     ) -> SolveResult:
-        """Solve the NLP at exponent ``p`` (one continuation stage)."""
+        """Solve the NLP at exponent ``p`` (one continuation stage).
+
+        ``globalization`` is the SQP line search (:class:`lpjax.solvers.SQPOptions`);
+        default: ``sqp_options["globalization"]``, else :data:`STAGE_GLOBALIZATION`.
+        """
         cn = self.compile(x)
         pl = self.scenario.planner
         m = pl.safety_margin if margin is None else margin
@@ -667,9 +679,12 @@ class Planner:
         if solver == "sqp":
             from .solvers.sqp import SQPOptions, solve
 
+            base = {"max_iter": max_iter, "tol": tol, "time_limit": tl, "verbose": verbose}
             opts = SQPOptions(
-                **{"max_iter": max_iter, "tol": tol, "time_limit": tl, "verbose": verbose}
+                **base
+                | {"globalization": STAGE_GLOBALIZATION}
                 | self.sqp_options
+                | ({} if globalization is None else {"globalization": globalization})
             )
             return solve(cn, x, prm, opts, y0=y0)
         if solver == "ipopt":
@@ -706,9 +721,49 @@ class Planner:
         in all. ``remaining()`` gives the seconds left. Returns every solve with a
         record ``{"resolve": k, "active_pairs": int | None, "note": str | None}``
         (the note says why the next solve followed).
+
+        The SQP solves use :data:`STAGE_GLOBALIZATION` (the filter line search); when
+        they end without success (other than a time limit or proven infeasibility),
+        the stage is solved once more from its start with the l1 merit line search,
+        with its own ``planner.max_iterations``, and those solves are appended.
         """
-        spec = self.scenario.planner
         say = log if log is not None else (lambda *a, **k: None)
+        glob = self.sqp_options.get("globalization", STAGE_GLOBALIZATION)
+        active0 = None if self.active is None else self.active.copy()
+        out = self._stage_solves(x, p, y0, margin, solver, verbose, remaining, say, glob)
+        r = out[-1][0]
+        if (
+            solver == "sqp"
+            and glob == "filter"
+            and not r.success
+            and r.status not in (Status.TIME_LIMIT, Status.INFEASIBLE)
+            and remaining() > 0
+        ):
+            st = _STATUS.get(r.status, r.status.value)
+            note = (
+                f"p = {p:g}: the filter line search ended in {st}; stage re-solved from its "
+                "start with the l1 merit line search"
+            )
+            out[-1][1]["note"] = note
+            say(f"  {note}")
+            self.active = active0  # the pairs of the stage's start (x has their points)
+            out += self._stage_solves(x, p, y0, margin, solver, verbose, remaining, say, "merit")
+        return out
+
+    def _stage_solves(
+        self,
+        x: np.ndarray,
+        p: float,
+        y0: Any,
+        margin: Any,
+        solver: str,
+        verbose: bool,
+        remaining: Callable[[], float],
+        say: Callable[..., None],
+        globalization: str,
+    ) -> list[tuple[SolveResult, dict[str, Any]]]:
+        """The solve and re-solves of :meth:`run_stage` with one SQP line search."""
+        spec = self.scenario.planner
         out: list[tuple[SolveResult, dict[str, Any]]] = []
         its = 0
         y = y0
@@ -725,6 +780,7 @@ class Planner:
                 verbose=verbose,
                 time_limit=remaining(),
                 max_iter=cap,
+                globalization=globalization,
             )
             its += r.iterations
             rec: dict[str, Any] = {

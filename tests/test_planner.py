@@ -131,6 +131,52 @@ def test_continuation_schedule_ratios():
         continuation_schedule((4.0,), float("nan"))
 
 
+def test_stage_falls_back_to_the_merit_line_search_when_the_filter_fails(monkeypatch):
+    """run_stage: the SQP stage solves use the filter line search; a stage it does not
+    solve is solved again from its start (same x, multipliers and active pairs) with
+    the l1 merit line search, and the note says so. A time limit is not retried."""
+    from types import SimpleNamespace
+
+    from lpjax.planner import STAGE_GLOBALIZATION, Planner
+    from lpjax.solvers import Status
+
+    assert STAGE_GLOBALIZATION == "filter"
+    pl = Planner(load_scenario("paper-rigid"))
+    pl.active = np.ones((3, 1), bool)
+    calls = []
+
+    def fake(x, p, *, y0, margin, solver, verbose, time_limit, max_iter, globalization):
+        calls.append((x.copy(), y0, globalization, pl.active.copy()))
+        pl.active = np.zeros((3, 1), bool)  # a solve may switch pairs on or off
+        status = outcome[globalization]
+        return SimpleNamespace(
+            x=x + 1.0,
+            iterations=5,
+            success=status is Status.SOLVED,
+            status=status,
+            kkt=SimpleNamespace(error=float("nan")),  # no pair waking, no re-centring
+        )
+
+    monkeypatch.setattr(pl, "solve_stage", fake)
+    x0 = np.zeros(4)
+    outcome = {"filter": Status.QP_FAILURE, "merit": Status.SOLVED}
+    out = pl.run_stage(x0, 4.0, y0="y")
+    assert [c[2] for c in calls] == ["filter", "merit"]
+    assert all(np.array_equal(c[0], x0) and c[1] == "y" for c in calls)
+    assert calls[1][3].all()  # the stage's own active pairs restored
+    assert out[-1][0].success and len(out) == 2
+    assert "merit line search" in out[0][1]["note"]
+    calls.clear()
+    outcome = {"filter": Status.TIME_LIMIT, "merit": Status.SOLVED}
+    out = pl.run_stage(x0, 4.0)
+    assert [c[2] for c in calls] == ["filter"] and not out[-1][0].success
+    calls.clear()
+    pl.sqp_options = {"globalization": "merit"}  # the caller's choice is kept: no fallback
+    outcome = {"merit": Status.QP_FAILURE}
+    pl.run_stage(x0, 4.0)
+    assert [c[2] for c in calls] == ["merit"]
+
+
 @pytest.mark.parametrize(
     "kw, match",
     [
