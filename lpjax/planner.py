@@ -15,7 +15,9 @@ The pipeline (the paper's section VII done as a library, DESIGN.md item 9):
    points; closest points and multipliers from :func:`lpjax.collision.clearance`.
 3. **Continuation in p** (``PlannerSpec.p_schedule``, ratios <= 1.5, inserted where
    needed): each stage is solved by the SQP of :mod:`lpjax.solvers.sqp` (or IPOPT,
-   ``solver="ipopt"``) warm-started with the previous stage's point and multipliers.
+   ``solver="ipopt"``) warm-started with the previous stage's point and multipliers,
+   with the filter line search and, for a stage it does not solve, the l1 merit line
+   search as a fallback (:data:`STAGE_GLOBALIZATION`, :meth:`Planner.run_stage`).
    ``p`` is a traced parameter: one compilation for all stages.
 
    Every stage adds the proximal term ``proximal_weight / N * sum |v - v_ref|^2`` on
@@ -438,7 +440,7 @@ class Planner:
             scenario = _with_p(scenario, p)
         self.scenario = scenario
         # extra lpjax.solvers.SQPOptions fields for every SQP stage solve (experiments,
-        # e.g. {"merit_memory": 16}); validated by SQPOptions itself
+        # e.g. {"globalization": "merit", "merit_memory": 16}); validated by SQPOptions
         self.sqp_options: dict[str, Any] = {}
         pl = scenario.planner
         if collocation is not None:

@@ -29,7 +29,11 @@ SCENARIOS = [
             "1.3e-3 when stopped); IPOPT on the same NLP solves every stage (170, 25, 104, "
             "246 iterations) and misses the dense check by 4e-4, so the SQP's merit line "
             "search, not the NLP, is at fault (2026-12-14; still failing with the warm "
-            "active-set QPs: the test ran 764 s)"
+            "active-set QPs: the test ran 764 s). With the filter line search (2026-12-14, "
+            "e6acefc) the p = 10 stage solves (a stall, then 17 iterations after "
+            "re-centring) but p = 14 stalls at KKT error ~1.7e-3 and the merit fallback "
+            "ends in a line-search failure: time_limit after 643 s of solving, dense "
+            "clearance 0.9996"
         ),
     ),
 ]
