@@ -1366,11 +1366,30 @@ class _SQP:
         phi_ref: float,
         dphi: float,
     ) -> tuple[Any, ...] | None:
+        trial = self._soc_point(pt, xt, cet, cit, pvals, Hd, eps)
+        if trial is None:
+            return None
+        xs, fs, ces, cis = trial
+        if self.merit(fs, ces, cis) <= phi_ref + self.o.armijo * min(dphi, 0.0):
+            # keep the multipliers of the original QP, the step of the corrected one
+            return 1.0, xs, fs, ces, cis, dataclasses.replace(st, d=xs - pt.x, kind="soc")
+        return None
+
+    def _soc_point(
+        self,
+        pt: _Point,
+        xt: np.ndarray,
+        cet: np.ndarray,
+        cit: np.ndarray,
+        pvals: np.ndarray,
+        Hd: Any,
+        eps: float,
+    ) -> tuple[np.ndarray, float, np.ndarray, np.ndarray] | None:
+        """Second-order correction: the QP re-solved with constants ``c(x + d) - J d``;
+        returns the corrected trial point ``(x, f, c_eq, c_in)`` or None."""
         d = xt - pt.x
-        ce_hat = cet - pt.Je @ d
-        ci_hat = cit - pt.Ji @ d
         try:
-            s_u, s_p, _ = self.solve_qp(pt, pvals, Hd, eps, ce_hat, ci_hat)
+            s_u, s_p, _ = self.solve_qp(pt, pvals, Hd, eps, cet - pt.Je @ d, cit - pt.Ji @ d)
         except _Failure as e:
             if e.status is Status.TIME_LIMIT:
                 raise
@@ -1381,10 +1400,7 @@ class _SQP:
             return None
         xs = np.clip(pt.x + cand.d, self.lb, self.ub)
         fs, ces, cis = self.fc(xs)
-        if self.merit(fs, ces, cis) <= phi_ref + self.o.armijo * min(dphi, 0.0):
-            # keep the multipliers of the original QP, the step of the corrected one
-            return 1.0, xs, fs, ces, cis, dataclasses.replace(st, d=xs - pt.x, kind="soc")
-        return None
+        return xs, fs, ces, cis
 
     # ------------------------------------------------------------------ filter
     # IPOPT's constants (Waechter and Biegler 2006, section 2.3)
@@ -1494,19 +1510,10 @@ class _SQP:
         eps: float,
         gd: float,
     ) -> tuple[Any, ...] | None:
-        d = xt - pt.x
-        try:
-            s_u, s_p, _ = self.solve_qp(pt, pvals, Hd, eps, cet - pt.Je @ d, cit - pt.Ji @ d)
-        except _Failure as e:
-            if e.status is Status.TIME_LIMIT:
-                raise
+        trial = self._soc_point(pt, xt, cet, cit, pvals, Hd, eps)
+        if trial is None:
             return None
-        self.counts["soc"] += 1
-        cand = s_p if s_p is not None else s_u
-        if cand is None:
-            return None
-        xs = np.clip(pt.x + cand.d, self.lb, self.ub)
-        fs, ces, cis = self.fc(xs)
+        xs, fs, ces, cis = trial
         ths = _viol(ces, cis) if _finite(ces, cis) else math.inf
         v0 = _viol(pt.ce, pt.ci)
         ok, ftype = self._filter_test(fs, ths, pt.f, v0, gd, 1.0)
