@@ -1344,7 +1344,17 @@ class _SQP:
             ):
                 return alpha, xt, ft, cet, cit, st
             if alpha == 1.0 and o.second_order_correction and st.kind != "el" and np.isfinite(phit):
-                soc = self._soc(pt, st, xt, cet, cit, pvals, Hd, eps, phi_ref, dphi)
+                soc = self._soc(
+                    pt,
+                    st,
+                    xt,
+                    cet,
+                    cit,
+                    pvals,
+                    Hd,
+                    eps,
+                    lambda f, ce, ci: self.merit(f, ce, ci) <= phi_ref + o.armijo * min(dphi, 0.0),
+                )
                 if soc is not None:
                     return soc
             if full_only:
@@ -1363,30 +1373,11 @@ class _SQP:
         pvals: np.ndarray,
         Hd: Any,
         eps: float,
-        phi_ref: float,
-        dphi: float,
+        accept: Any,
     ) -> tuple[Any, ...] | None:
-        trial = self._soc_point(pt, xt, cet, cit, pvals, Hd, eps)
-        if trial is None:
-            return None
-        xs, fs, ces, cis = trial
-        if self.merit(fs, ces, cis) <= phi_ref + self.o.armijo * min(dphi, 0.0):
-            # keep the multipliers of the original QP, the step of the corrected one
-            return 1.0, xs, fs, ces, cis, dataclasses.replace(st, d=xs - pt.x, kind="soc")
-        return None
-
-    def _soc_point(
-        self,
-        pt: _Point,
-        xt: np.ndarray,
-        cet: np.ndarray,
-        cit: np.ndarray,
-        pvals: np.ndarray,
-        Hd: Any,
-        eps: float,
-    ) -> tuple[np.ndarray, float, np.ndarray, np.ndarray] | None:
-        """Second-order correction: the QP re-solved with constants ``c(x + d) - J d``;
-        returns the corrected trial point ``(x, f, c_eq, c_in)`` or None."""
+        """Second-order correction of a rejected full step: the QP re-solved with
+        constants ``c(x + d) - J d``; the corrected point is taken when
+        ``accept(f, c_eq, c_in)`` (the caller's merit or filter test) is True."""
         d = xt - pt.x
         try:
             s_u, s_p, _ = self.solve_qp(pt, pvals, Hd, eps, cet - pt.Je @ d, cit - pt.Ji @ d)
@@ -1400,7 +1391,10 @@ class _SQP:
             return None
         xs = np.clip(pt.x + cand.d, self.lb, self.ub)
         fs, ces, cis = self.fc(xs)
-        return xs, fs, ces, cis
+        if not accept(fs, ces, cis):
+            return None
+        # keep the multipliers of the original QP, the step of the corrected one
+        return 1.0, xs, fs, ces, cis, dataclasses.replace(st, d=xs - pt.x, kind="soc")
 
     # ------------------------------------------------------------------ filter
     # IPOPT's constants (Waechter and Biegler 2006, section 2.3)
@@ -1464,6 +1458,14 @@ class _SQP:
         else:
             alpha_min = ga * gth
         alpha_min = max(alpha_min, o.min_alpha)
+
+        def filter_accept(fs: float, ces: np.ndarray, cis: np.ndarray) -> bool:  # SOC point
+            ths = _viol(ces, cis) if _finite(ces, cis) else math.inf
+            ok, ftype = self._filter_test(fs, ths, f0, th0, gd, 1.0)
+            if ok:
+                self._accept_filter(ftype, f0, th0)
+            return ok
+
         alpha = 1.0
         while True:
             if self.remaining() <= 0:
@@ -1482,7 +1484,7 @@ class _SQP:
                 and np.isfinite(tht)
                 and tht >= th0
             ):
-                soc = self._filter_soc(pt, st, xt, cet, cit, pvals, Hd, eps, gd)
+                soc = self._soc(pt, st, xt, cet, cit, pvals, Hd, eps, filter_accept)
                 if soc is not None:
                     return soc
             if full_only:
@@ -1497,30 +1499,6 @@ class _SQP:
             # drop the entries the new one dominates
             self.filter = [e for e in self.filter if not (e[0] >= entry[0] and e[1] >= entry[1])]
             self.filter.append(entry)
-
-    def _filter_soc(
-        self,
-        pt: _Point,
-        st: _Step,
-        xt: np.ndarray,
-        cet: np.ndarray,
-        cit: np.ndarray,
-        pvals: np.ndarray,
-        Hd: Any,
-        eps: float,
-        gd: float,
-    ) -> tuple[Any, ...] | None:
-        trial = self._soc_point(pt, xt, cet, cit, pvals, Hd, eps)
-        if trial is None:
-            return None
-        xs, fs, ces, cis = trial
-        ths = _viol(ces, cis) if _finite(ces, cis) else math.inf
-        v0 = _viol(pt.ce, pt.ci)
-        ok, ftype = self._filter_test(fs, ths, pt.f, v0, gd, 1.0)
-        if not ok:
-            return None
-        self._accept_filter(ftype, pt.f, v0)
-        return 1.0, xs, fs, ces, cis, dataclasses.replace(st, d=xs - pt.x, kind="soc")
 
     # ------------------------------------------------------------------ multipliers
     def ls_multipliers(

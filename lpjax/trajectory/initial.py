@@ -381,8 +381,8 @@ def closest_points(
     pr = jnp.asarray(min(p, tr.scenario.robot.shape.p))
     kappa = np.asarray(s["curvature"], np.float64) if tr.bendable else np.zeros(tr.n_nodes)
     obs = [tr.obstacle(j, jnp.asarray(min(p, tr._obs[j]["p"]))) for j in range(tr.n_obs)]
-    # one jitted call for all pairs (a Python loop of eager calls per pair took
-    # 1.2-1.9 s per continuation stage of paper-rigid)
+    # one jitted call for all pairs (a Python loop of eager calls per pair took 2-8 s
+    # a call on paper-rigid, paper-bendable and cluttered-room; now ~0.03 s)
     V, L = _surface_points(
         tr.bendable,
         tr.robot_shape(0.0, pr).half_lengths,
