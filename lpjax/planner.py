@@ -727,7 +727,10 @@ class Planner:
         The SQP solves use :data:`STAGE_GLOBALIZATION` (the filter line search); when
         they end without success (other than a time limit or proven infeasibility),
         the stage is solved once more from its start with the l1 merit line search,
-        with its own ``planner.max_iterations``, and those solves are appended.
+        with its own ``planner.max_iterations``, and those solves are appended. A
+        filter solve that creeps (STALLED with ``info["stall"] == "creep"``: every
+        Hessian shifted, :class:`~lpjax.solvers.SQPOptions` ``creep_iterations``) goes
+        to that fallback at once instead of being re-centred.
         """
         say = log if log is not None else (lambda *a, **k: None)
         glob = self.sqp_options.get("globalization", STAGE_GLOBALIZATION)
@@ -805,6 +808,8 @@ class Planner:
                 continue
             if r.success or r.status not in _RECENTRE or not np.isfinite(r.kkt.error):
                 break
+            if globalization == "filter" and r.info.get("stall") == "creep":
+                break  # the Hessian's shift, not the proximal centre, holds it: fall back
             rec["note"] = (
                 f"p = {p:g}: {st} at KKT error {r.kkt.error:.2e}; proximal term re-centred"
             )

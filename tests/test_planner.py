@@ -177,6 +177,42 @@ def test_stage_falls_back_to_the_merit_line_search_when_the_filter_fails(monkeyp
     assert [c[2] for c in calls] == ["merit"]
 
 
+def test_a_creeping_filter_stage_falls_back_at_once(monkeypatch):
+    """A filter solve that ends STALLED because it creeps (every Hessian shifted) is not
+    re-centred: the stage goes straight to the merit fallback. Other stalls are
+    re-centred first (up to MAX_RESOLVES times), as before."""
+    from types import SimpleNamespace
+
+    from lpjax.planner import MAX_RESOLVES, Planner
+    from lpjax.solvers import Status
+
+    pl = Planner(load_scenario("paper-rigid"))
+    pl.active = np.ones((3, 1), bool)
+    calls = []
+
+    def fake(x, p, *, y0, margin, solver, verbose, time_limit, max_iter, globalization):
+        calls.append(globalization)
+        ok = globalization == "merit"
+        return SimpleNamespace(
+            x=x + 1.0,
+            iterations=5,
+            success=ok,
+            status=Status.SOLVED if ok else Status.STALLED,
+            kkt=SimpleNamespace(error=0.07),  # finite: a re-centring is possible
+            info={"stall": None if ok else kind},
+        )
+
+    monkeypatch.setattr(pl, "solve_stage", fake)
+    monkeypatch.setattr(pl, "wake_pairs", lambda x, p: (0, x))
+    kind = "creep"
+    out = pl.run_stage(np.zeros(4), 4.0)
+    assert calls == ["filter", "merit"] and out[-1][0].success
+    calls.clear()
+    kind = "no_progress"
+    out = pl.run_stage(np.zeros(4), 4.0)
+    assert calls == ["filter"] * (MAX_RESOLVES + 1) + ["merit"] and out[-1][0].success
+
+
 @pytest.mark.parametrize(
     "kw, match",
     [

@@ -23,7 +23,7 @@ from lpjax.solvers import (
     solve,
     solve_ipopt,
 )
-from lpjax.solvers.sqp import _SQP
+from lpjax.solvers.sqp import _SQP, _BandedPD
 
 # ------------------------------------------------------------------ Hock-Schittkowski
 
@@ -629,3 +629,88 @@ def test_active_set_refinement_gives_up_early_on_a_churning_working_set(monkeypa
     np.testing.assert_allclose(ok[0], r.x, atol=1e-5)
     assert out is None or np.allclose(out[0], ok[0], atol=1e-8)
     assert n_churn < 15
+
+
+def test_creeping_under_a_shifted_hessian_ends_in_stalled(monkeypatch):
+    # Every Hessian reported as shifted and every step a crawl (1e-9 of the QP step):
+    # the KKT error cannot halve and f hardly changes, the signature of the creep
+    # seen on paper-bendable. The no-progress test is off, so only the creep test ends it.
+    orig_h = _SQP.hessian_values
+
+    def shifted(self, *a, **k):
+        vals, delta, H = orig_h(self, *a, **k)
+        return vals, max(delta, 1.0), H
+
+    def crawl(self, pt, st, v0, pvals, Hd, eps, full_only=False):
+        xn = pt.x + 1e-9 * st.d
+        ft, cet, cit = self.fc(xn)
+        return 1.0, xn, ft, cet, cit, st
+
+    monkeypatch.setattr(_SQP, "line_search", crawl)
+    nlp = _rosenbrock()
+    x0 = np.full(10, -1.2)
+    base = dict(max_iter=60, stall_iterations=0, creep_iterations=20)
+    plain = solve(nlp, x0, options=SQPOptions(**base))
+    assert plain.status is Status.MAX_ITERATIONS  # unshifted: not a creep
+    monkeypatch.setattr(_SQP, "hessian_values", shifted)
+    r = solve(nlp, x0, options=SQPOptions(**base))
+    assert r.status is Status.STALLED and r.info["stall"] == "creep"
+    assert r.iterations == 20 and "creeping" in r.message and r.best_iterate
+    off = solve(nlp, x0, options=SQPOptions(**base | {"creep_iterations": 0}))
+    assert off.status is Status.MAX_ITERATIONS and off.info["stall"] is None
+    loose = solve(nlp, x0, options=SQPOptions(**base | {"creep_objective": 0.0}))
+    assert loose.status is Status.MAX_ITERATIONS  # f still changes a little
+    with pytest.raises(ValueError, match="creep_iterations"):
+        SQPOptions(creep_iterations=-1)
+    with pytest.raises(ValueError, match="creep_objective"):
+        SQPOptions(creep_objective=float("nan"))
+
+
+def _arrow_band(rng, n, bw, n_dense):
+    """Random symmetric pattern: a band of half-width bw in a shuffled order, plus
+    n_dense full rows / columns (like a free final time)."""
+    i, j = np.nonzero(np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= bw)
+    keep = rng.random(i.size) < 0.6
+    pat = sp.coo_matrix((np.ones(keep.sum()), (i[keep], j[keep])), shape=(n, n)).tocsc()
+    dense = rng.choice(n, n_dense, replace=False)
+    pat = pat.tolil()
+    for d in dense:
+        pat[d, :] = 1.0
+        pat[:, d] = 1.0
+    perm = rng.permutation(n)
+    pat = sp.csc_matrix(pat)[perm][:, perm]
+    return sp.csc_matrix(pat + pat.T + sp.identity(n)) != 0
+
+
+def test_banded_pd_test_agrees_with_eigenvalues_and_superlu():
+    """_BandedPD (banded Cholesky after a reverse Cuthill-McKee order, dense columns
+    last with a Schur complement) gives the same verdict as the eigenvalues and the
+    SuperLU LDL^T test on definite, barely indefinite and indefinite matrices."""
+    rng = np.random.default_rng(3)
+    verdicts = {True: 0, False: 0}
+    for n, bw, n_dense in [(60, 4, 0), (80, 6, 1), (120, 5, 3), (200, 8, 2)]:
+        pat = _arrow_band(rng, n, bw, n_dense)
+        chk = _BandedPD(pat)
+        assert chk.usable and chk.k == n_dense and chk.bw <= 4 * bw + 2, (chk.bw, chk.k)
+        r, c = pat.nonzero()
+        for _ in range(6):
+            vals = rng.standard_normal(r.size)
+            A = sp.csc_matrix((vals, (r, c)), shape=(n, n))
+            A = sp.csc_matrix(A + A.T)
+            w = np.linalg.eigvalsh(A.toarray())
+            for shift in (-w.min() + 1e-3, -w.min() - 1e-3, -w.min() + 1.0, 0.0):
+                M = sp.csc_matrix(A + shift * sp.identity(n))
+                truth = bool(np.linalg.eigvalsh(M.toarray()).min() > 0)
+                assert chk(M) is truth
+                assert _SQP._is_pd(M) is truth
+                verdicts[truth] += 1
+        # an entry outside the pattern's band: no verdict (the caller uses SuperLU)
+        in_band = chk.inv < chk.ns
+        gap = np.abs(chk.inv[:, None] - chk.inv[None, :]) * ~pat.toarray()
+        gap[~in_band] = 0
+        gap[:, ~in_band] = 0
+        fi, fj = np.unravel_index(np.argmax(gap), (n, n))
+        assert gap[fi, fj] > chk.bw
+        E = sp.csc_matrix(([1.0, 1.0], ([fi, fj], [fj, fi])), shape=(n, n))
+        assert chk(sp.csc_matrix(10.0 * n * sp.identity(n) + E)) is None
+    assert min(verdicts.values()) >= 20, verdicts

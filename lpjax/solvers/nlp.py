@@ -113,7 +113,7 @@ _STATUS_MESSAGES = {
     Status.TIME_LIMIT: "Wall-clock time limit reached before convergence.",
     Status.LINE_SEARCH_FAILURE: "The line search could not decrease the merit function.",
     Status.STALLED: "The iterates stopped making progress: over the stall window the "
-    "objective did not change and the KKT error did not halve.",
+    "objective (almost) did not change and the KKT error did not halve.",
     Status.SOLVER_FAILURE: "The external NLP solver reported a failure.",
 }
 

@@ -32,7 +32,10 @@ least-squares multiplier (IPOPT-style, sign-constrained, zero if larger than 1e3
   IPOPT-style (start at ``delta_init`` or :math:`\delta_{last}/3`, multiply by 100 the
   first time and by 8 afterwards), so :math:`\delta` only covers the negative
   curvature left in the null space (what IPOPT's inertia correction achieves on its
-  KKT matrix). Positive definiteness is tested by the pivots of a sparse symmetric
+  KKT matrix). Positive definiteness is tested by a banded Cholesky factorisation
+  (LAPACK ``pbtrf``) after a reverse Cuthill-McKee order fixed for the pattern, dense
+  columns last through their Schur complement (:class:`_BandedPD`; a B-spline
+  transcription is a narrow band), else by the pivots of a sparse symmetric
   :math:`LDL^\top` (SuperLU, symmetric mode, diagonal pivots). On top of that an
   adaptive proximal term (``proximal``, Levenberg-Marquardt-like soft trust region)
   grows after short steps and vanishes after full steps.
@@ -133,7 +136,11 @@ multipliers (also those of the QP just solved at that point); SOLVED requires th
 primal infeasibility <= ``constr_viol_tol`` (default ``tol``) and the scaled dual
 infeasibility and complementarity <= ``tol``. Every other outcome returns the best
 iterate seen (smallest KKT error), ``best_iterate=True``, with the failing status;
-INFEASIBLE returns the point where infeasibility was detected.
+INFEASIBLE returns the point where infeasibility was detected. STALLED ends two kinds
+of non-progress: no change of the objective while the KKT error does not halve
+(``stall_iterations``: an active-set cycle), and a creep, every Hessian shifted by the
+inertia correction while the objective hardly moves (``creep_iterations``;
+``info["stall"]`` says which).
 """
 
 from __future__ import annotations
@@ -251,6 +258,15 @@ class SQPOptions:
             at most 1e-10 relative (an active-set cycle, or a point where stationarity
             cannot be reached, e.g. a degenerate constraint Jacobian); 0 disables the
             test [25].
+        creep_iterations: stop with status STALLED (``info["stall"] == "creep"``) when,
+            over this many iterations, the smallest KKT error seen has not halved, the
+            objective changed by less than ``creep_objective`` relative in all, and
+            every one of them needed the inertia correction (delta > 0): the shifted
+            Hessian then holds the steps to a slow, gradient-like crawl that does not
+            end (paper-bendable from a perturbed start, 2026-12-14: dual infeasibility
+            0.075 for 400+ iterations, steps 1e-6..1e-3 with delta up to 1e4, 0.3-2 s
+            an iteration); 0 disables the test [50].
+        creep_objective: see ``creep_iterations`` [1e-4].
     """
 
     max_iter: int = 200
@@ -290,6 +306,8 @@ class SQPOptions:
     osqp_settings: dict[str, Any] = dataclasses.field(default_factory=dict)
     s_max: float = 100.0
     stall_iterations: int = 25
+    creep_iterations: int = 50
+    creep_objective: float = 1e-4
 
     def __post_init__(self) -> None:
         if self.hessian not in ("exact", "bfgs"):
@@ -312,6 +330,14 @@ class SQPOptions:
             )
         if self.stall_iterations < 0 or int(self.stall_iterations) != self.stall_iterations:
             raise ValueError("stall_iterations must be a non-negative integer")
+        if self.creep_iterations < 0 or int(self.creep_iterations) != self.creep_iterations:
+            raise ValueError(
+                f"creep_iterations must be a non-negative integer, got {self.creep_iterations!r}"
+            )
+        if not self.creep_objective >= 0:
+            raise ValueError(
+                f"creep_objective must be >= 0 (relative change), got {self.creep_objective!r}"
+            )
         if not 0 < self.backtrack < 1 or not 0 < self.armijo < 0.5:
             raise ValueError("need 0 < backtrack < 1 and 0 < armijo < 0.5")
         if (
@@ -510,6 +536,84 @@ def _sign_constrained_lstsq(
         keep &= ~bad
     w[nonneg] = np.maximum(w[nonneg], 0.0)
     return w
+
+
+class _BandedPD:
+    r"""Positive-definiteness test by a banded Cholesky factorisation (LAPACK ``pbtrf``).
+
+    Built once per sparsity pattern (the union of every matrix the SQP tests): rows
+    and columns with more than ``max(32, 4 x median)`` entries (e.g. a free final
+    time) are *dense* and ordered last, the others by reverse Cuthill-McKee, which
+    leaves the B-spline transcription's Hessians a narrow band (half-bandwidth 43 for
+    paper-rigid's n = 426). With that order, ``M = [[A, B], [B^T, C]]`` (``A``
+    banded) is positive definite iff ``A`` is and so is the Schur complement
+    ``C - B^T A^-1 B`` (dense, one row per dense column). The Cholesky factorisation
+    stops at the first non-positive pivot, so an indefinite matrix costs less than a
+    definite one; against SuperLU's symmetric-mode ``LDL^T`` the answer is the same
+    (all 281 tests of a paper-rigid solve, 2026-12-14) at about half the time.
+    ``usable`` is False where the band is not narrow (``bandwidth > n / 4``): the
+    caller keeps SuperLU there.
+    """
+
+    def __init__(self, pattern: Any) -> None:
+        from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+        S = sp.csr_matrix(pattern, dtype=bool)
+        n = S.shape[0]
+        S = sp.csr_matrix(S + S.T + sp.identity(n, dtype=bool, format="csr"))
+        deg = np.diff(S.indptr)
+        dense = deg > max(32, 4 * int(np.median(deg))) if n else np.zeros(0, bool)
+        rest = np.flatnonzero(~dense)
+        order = reverse_cuthill_mckee(sp.csr_matrix(S[rest][:, rest]), symmetric_mode=True)
+        perm = np.concatenate([rest[order], np.flatnonzero(dense)])
+        self.inv = np.empty(n, dtype=np.int64)
+        self.inv[perm] = np.arange(n)
+        c = S.tocoo()
+        i, j = self.inv[c.row], self.inv[c.col]
+        self.ns = int(rest.size)
+        self.k = n - self.ns
+        inside = (i < self.ns) & (j < self.ns)
+        self.bw = int(np.max(np.abs(i[inside] - j[inside]), initial=0))
+        self.usable = n > 0 and self.bw <= max(8, n // 4) and self.k <= 64
+
+    def __call__(self, M: sp.csc_matrix) -> bool | None:
+        """True / False, or None when ``M`` has an entry outside the built band."""
+        import scipy.linalg as sla
+
+        if not M.has_canonical_format:
+            M = M.copy()
+            M.sum_duplicates()
+        i = self.inv[M.indices]
+        j = np.repeat(self.inv, np.diff(M.indptr))
+        low = i >= j
+        i, j, d = i[low], j[low], M.data[low]
+        ns, bw = self.ns, self.bw
+        band = i < ns
+        ib, jb = i[band], j[band]
+        if np.any(ib - jb > bw):
+            return None
+        ab = np.zeros((bw + 1, ns))
+        ab[ib - jb, jb] = d[band]
+        cb, info = sla.lapack.dpbtrf(ab, lower=1)
+        if info != 0:
+            return False
+        if self.k:
+            k = self.k
+            rb = ~band & (j < ns)
+            B = np.zeros((ns, k))
+            B[j[rb], i[rb] - ns] = d[rb]
+            rc = ~band & (j >= ns)
+            C = np.zeros((k, k))
+            C[i[rc] - ns, j[rc] - ns] = d[rc]
+            C = C + np.tril(C, -1).T
+            Y, info = sla.lapack.dpbtrs(cb, B, lower=1)
+            if info != 0:
+                return False
+            try:
+                np.linalg.cholesky(C - B.T @ Y)
+            except np.linalg.LinAlgError:
+                return False
+        return True
 
 
 class _QP:
@@ -714,6 +818,7 @@ class _SQP:
             order = np.lexsort((ri, cj))
             self.h_r, self.h_c = ri[order], cj[order]
         self.augment = False
+        self.banded_pd: _BandedPD | None = None
         if not self.dense_h:
             pat = cnlp.hess_pattern
             self.augment = opts.augment and (me + mi) > 0
@@ -727,6 +832,7 @@ class _SQP:
                     self.augment = False
             pat = sp.csc_matrix(pat)
             pat.sort_indices()
+            self.banded_pd = _BandedPD(pat)
             self.h_r = pat.indices.astype(np.int64)
             self.h_c = np.repeat(np.arange(n), np.diff(pat.indptr))
             hp = cnlp.hess_pattern
@@ -854,7 +960,7 @@ class _SQP:
             Hc = 0.5 * (Hc + Hc.T)
             return Hc[self.h_r, self.h_c].copy(), float(max(0.0, floor - w.min())), Hc
         eye = sp.identity(n, format="csc")
-        if extra_delta <= 0.0 and self._is_pd(Hs):
+        if extra_delta <= 0.0 and self.is_pd(Hs):
             return self._layout(data, 0.0), 0.0, Hs
         base, vals = Hs, self._layout(data, 0.0)
         if self.augment:
@@ -867,7 +973,7 @@ class _SQP:
                 rho = min(rho, rho_max)
                 while extra_delta <= 0.0:
                     Ha = sp.csc_matrix(Hs + rho * M)
-                    if self._is_pd(Ha):
+                    if self.is_pd(Ha):
                         self.rho_aug = rho
                         self.aug = dict(info, rho=rho)
                         return vals + rho * mvals, 0.0, Ha
@@ -887,7 +993,7 @@ class _SQP:
             delta = max(o.delta_min, self.delta_last / 3.0)
         delta = max(delta, extra_delta)
         first = self.delta_last == 0.0
-        while not self._is_pd(sp.csc_matrix(base + delta * eye)):
+        while not self.is_pd(sp.csc_matrix(base + delta * eye)):
             delta *= 100.0 if first else 8.0
             if delta > o.delta_max:
                 raise _Failure(
@@ -977,6 +1083,20 @@ class _SQP:
         r[lo_b] -= self.lb[lo_b] - x[lo_b]
         r[up_b] -= self.ub[up_b] - x[up_b]
         return a["rho"] * r
+
+    def is_pd(self, M: Any) -> bool:
+        """Positive definiteness of a matrix of the Hessian's (union) pattern: the
+        banded Cholesky test (:class:`_BandedPD`) where the band is narrow, else (or
+        for an entry outside the band) :meth:`_is_pd`."""
+        b = self.banded_pd
+        if b is not None and b.usable:
+            Ms = sp.csc_matrix(M)
+            if not np.all(np.isfinite(Ms.data)):
+                return False
+            ans = b(Ms)
+            if ans is not None:
+                return ans
+        return self._is_pd(M)
 
     @staticmethod
     def _is_pd(M: Any) -> bool:
@@ -1703,6 +1823,7 @@ def solve(
             print(f"SQP: {status.name} after {k} iterations: {msg}")
         info = dict(S.counts)
         info["refined"] = S.qp.n_refined
+        info["stall"] = stall_kind if status is Status.STALLED else None
         info["warm_active_set"] = S.qp.n_active_set
         info.update(
             penalty=S.penalty,
@@ -1781,6 +1902,9 @@ def solve(
     retries = 0
     last: dict[str, Any] = {"step": None, "alpha": None, "qp": "-", "delta": None}
     progress: list[tuple[float, float]] = []  # (best KKT error, f) after each iteration
+    shifted: list[bool] = []  # did iteration i need the inertia correction (delta > 0)?
+    stall_kind = None
+    it_shift = False
     while True:
         kkt = S.kkt(pt, ye, yi, z)
         if best is None or kkt.error < best["kkt"].error or not np.isfinite(best["kkt"].error):
@@ -1812,10 +1936,30 @@ def solve(
         if w and len(progress) > w:
             (e_then, f_then), (e_now, f_now) = progress[-1 - w], progress[-1]
             if e_now > 0.5 * e_then and abs(f_now - f_then) <= 1e-10 * max(1.0, abs(f_now)):
+                stall_kind = "no_progress"
                 return finish(
                     Status.STALLED,
                     f"(iterations {k - w} to {k}: best KKT error {e_now:.3e}, objective "
                     f"change {abs(f_now - f_then):.1e}).",
+                    k,
+                    pt,
+                    ye,
+                    yi,
+                    z,
+                    kkt,
+                    True,
+                )
+        w = o.creep_iterations
+        if w and len(shifted) >= w and all(shifted[-w:]):
+            (e_then, f_then), (e_now, f_now) = progress[-1 - w], progress[-1]
+            df = abs(f_now - f_then)
+            if e_now > 0.5 * e_then and df <= o.creep_objective * max(1.0, abs(f_now)):
+                stall_kind = "creep"
+                return finish(
+                    Status.STALLED,
+                    f"(creeping: over iterations {k - w} to {k} every Hessian needed the "
+                    f"inertia correction (last delta {S.delta_last:.1e}), best KKT error "
+                    f"{e_now:.3e}, objective change {df:.1e}).",
                     k,
                     pt,
                     ye,
@@ -1841,6 +1985,7 @@ def solve(
         try:
             v0 = _viol(pt.ce, pt.ci)
             pvals, delta, Hd = S.hessian_values(pt, ye, yi, z, extra_delta)
+            it_shift = delta > 0.0
             if S.prox > 0.0 and S.B is None:  # line-search-driven proximal term
                 pvals = pvals.copy()
                 pvals[S.h_diag] += S.prox
@@ -1964,6 +2109,7 @@ def solve(
                 S.update_prox(alpha)
             pt = new
             S.remember(pt)
+            shifted.append(it_shift)
             k += 1
             extra_delta = 0.0
             tight_qp = False
