@@ -656,6 +656,8 @@ def test_creeping_under_a_shifted_hessian_ends_in_stalled(monkeypatch):
     r = solve(nlp, x0, options=SQPOptions(**base))
     assert r.status is Status.STALLED and r.info["stall"] == "creep"
     assert r.iterations == 20 and "creeping" in r.message and r.best_iterate
+    small = solve(nlp, x0, options=SQPOptions(**base | {"creep_delta": 1.5}))
+    assert small.status is Status.MAX_ITERATIONS  # a crawl under a small shift is left alone
     off = solve(nlp, x0, options=SQPOptions(**base | {"creep_iterations": 0}))
     assert off.status is Status.MAX_ITERATIONS and off.info["stall"] is None
     loose = solve(nlp, x0, options=SQPOptions(**base | {"creep_objective": 0.0}))
@@ -664,6 +666,8 @@ def test_creeping_under_a_shifted_hessian_ends_in_stalled(monkeypatch):
         SQPOptions(creep_iterations=-1)
     with pytest.raises(ValueError, match="creep_objective"):
         SQPOptions(creep_objective=float("nan"))
+    with pytest.raises(ValueError, match="creep_delta"):
+        SQPOptions(creep_delta=-1.0)
 
 
 def _arrow_band(rng, n, bw, n_dense):

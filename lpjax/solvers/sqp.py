@@ -260,13 +260,17 @@ class SQPOptions:
             test [25].
         creep_iterations: stop with status STALLED (``info["stall"] == "creep"``) when,
             over this many iterations, the smallest KKT error seen has not halved, the
-            objective changed by less than ``creep_objective`` relative in all, and
-            every one of them needed the inertia correction (delta > 0): the shifted
-            Hessian then holds the steps to a slow, gradient-like crawl that does not
-            end (paper-bendable from a perturbed start, 2026-12-14: dual infeasibility
-            0.075 for 400+ iterations, steps 1e-6..1e-3 with delta up to 1e4, 0.3-2 s
-            an iteration); 0 disables the test [50].
+            objective changed by less than ``creep_objective`` relative in all, every
+            one of them needed the inertia correction (delta > 0) and the median
+            delta was at least ``creep_delta``: a Hessian shifted that much holds the
+            steps to a gradient-like crawl that does not end (paper-bendable from a
+            perturbed start, 2026-12-14: dual infeasibility 0.075 for 400+ iterations,
+            delta 1e1..1e4 with max|H_ii| ~1e10, 0.3-2 s an iteration). A crawl under
+            a tiny shift (another start: delta ~1e-5, the same slow objective
+            decrease) is left alone: it converged in a few hundred iterations. 0
+            disables the test [50].
         creep_objective: see ``creep_iterations`` [1e-4].
+        creep_delta: see ``creep_iterations``; absolute, like ``delta_init`` [1.0].
     """
 
     max_iter: int = 200
@@ -308,6 +312,7 @@ class SQPOptions:
     stall_iterations: int = 25
     creep_iterations: int = 50
     creep_objective: float = 1e-4
+    creep_delta: float = 1.0
 
     def __post_init__(self) -> None:
         if self.hessian not in ("exact", "bfgs"):
@@ -338,6 +343,8 @@ class SQPOptions:
             raise ValueError(
                 f"creep_objective must be >= 0 (relative change), got {self.creep_objective!r}"
             )
+        if not self.creep_delta >= 0:
+            raise ValueError(f"creep_delta must be >= 0, got {self.creep_delta!r}")
         if not 0 < self.backtrack < 1 or not 0 < self.armijo < 0.5:
             raise ValueError("need 0 < backtrack < 1 and 0 < armijo < 0.5")
         if (
@@ -1902,9 +1909,9 @@ def solve(
     retries = 0
     last: dict[str, Any] = {"step": None, "alpha": None, "qp": "-", "delta": None}
     progress: list[tuple[float, float]] = []  # (best KKT error, f) after each iteration
-    shifted: list[bool] = []  # did iteration i need the inertia correction (delta > 0)?
+    shifts: list[float] = []  # the inertia correction delta of each iteration (0: none)
     stall_kind = None
-    it_shift = False
+    it_shift = 0.0
     while True:
         kkt = S.kkt(pt, ye, yi, z)
         if best is None or kkt.error < best["kkt"].error or not np.isfinite(best["kkt"].error):
@@ -1950,15 +1957,20 @@ def solve(
                     True,
                 )
         w = o.creep_iterations
-        if w and len(shifted) >= w and all(shifted[-w:]):
+        if w and len(shifts) >= w and min(shifts[-w:]) > 0.0:
             (e_then, f_then), (e_now, f_now) = progress[-1 - w], progress[-1]
             df = abs(f_now - f_then)
-            if e_now > 0.5 * e_then and df <= o.creep_objective * max(1.0, abs(f_now)):
+            med = float(np.median(shifts[-w:]))
+            if (
+                e_now > 0.5 * e_then
+                and df <= o.creep_objective * max(1.0, abs(f_now))
+                and med >= o.creep_delta
+            ):
                 stall_kind = "creep"
                 return finish(
                     Status.STALLED,
                     f"(creeping: over iterations {k - w} to {k} every Hessian needed the "
-                    f"inertia correction (last delta {S.delta_last:.1e}), best KKT error "
+                    f"inertia correction (median delta {med:.1e}), best KKT error "
                     f"{e_now:.3e}, objective change {df:.1e}).",
                     k,
                     pt,
@@ -1985,7 +1997,7 @@ def solve(
         try:
             v0 = _viol(pt.ce, pt.ci)
             pvals, delta, Hd = S.hessian_values(pt, ye, yi, z, extra_delta)
-            it_shift = delta > 0.0
+            it_shift = delta
             if S.prox > 0.0 and S.B is None:  # line-search-driven proximal term
                 pvals = pvals.copy()
                 pvals[S.h_diag] += S.prox
@@ -2109,7 +2121,7 @@ def solve(
                 S.update_prox(alpha)
             pt = new
             S.remember(pt)
-            shifted.append(it_shift)
+            shifts.append(it_shift)
             k += 1
             extra_delta = 0.0
             tight_qp = False
