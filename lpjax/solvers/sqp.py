@@ -94,6 +94,9 @@ the same starts, paper-rigid 59 SQP iterations over its continuation ladder inst
 (merit: 19 with 295-1048); the one it lost is solved by the planner's fallback to the
 merit line search (:meth:`lpjax.planner.Planner.run_stage`). On HS7 it takes 34
 iterations against 8 (an excursion to large infeasibility that theta_max allows).
+paper-bendable's perturbed starts 13 and 14 crept under the filter (``creep_iterations``
+now ends that, and the planner falls back to merit at once): 13 is then solved, 14
+stalls in the cost-64 basin where starts 0 and 5 end too.
 
 **Accuracy / polishing**: OSQP's tolerance is ``qp_eps_factor`` times the KKT error
 (clipped to ``[qp_eps_min, qp_eps_max]``), so it tightens as the iterates converge.
@@ -558,8 +561,9 @@ class _BandedPD:
     stops at the first non-positive pivot, so an indefinite matrix costs less than a
     definite one; against SuperLU's symmetric-mode ``LDL^T`` the answer is the same
     (all 281 tests of a paper-rigid solve, 2026-12-14) at about half the time.
-    ``usable`` is False where the band is not narrow (``bandwidth > n / 4``): the
-    caller keeps SuperLU there.
+    ``usable`` is False where the band is not narrow (half-bandwidth above
+    ``max(8, n // 4)``) or more than 64 columns are dense: the caller keeps SuperLU
+    there.
     """
 
     def __init__(self, pattern: Any) -> None:
@@ -567,9 +571,12 @@ class _BandedPD:
 
         S = sp.csr_matrix(pattern, dtype=bool)
         n = S.shape[0]
+        self.usable = False
+        if n == 0:
+            return
         S = sp.csr_matrix(S + S.T + sp.identity(n, dtype=bool, format="csr"))
         deg = np.diff(S.indptr)
-        dense = deg > max(32, 4 * int(np.median(deg))) if n else np.zeros(0, bool)
+        dense = deg > max(32, 4 * int(np.median(deg)))
         rest = np.flatnonzero(~dense)
         order = reverse_cuthill_mckee(sp.csr_matrix(S[rest][:, rest]), symmetric_mode=True)
         perm = np.concatenate([rest[order], np.flatnonzero(dense)])
@@ -581,7 +588,7 @@ class _BandedPD:
         self.k = n - self.ns
         inside = (i < self.ns) & (j < self.ns)
         self.bw = int(np.max(np.abs(i[inside] - j[inside]), initial=0))
-        self.usable = n > 0 and self.bw <= max(8, n // 4) and self.k <= 64
+        self.usable = self.bw <= max(8, n // 4) and self.k <= 64
 
     def __call__(self, M: sp.csc_matrix) -> bool | None:
         """True / False, or None when ``M`` has an entry outside the built band."""
