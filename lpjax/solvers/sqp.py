@@ -1790,6 +1790,7 @@ def solve(
         )
     history: list[dict[str, Any]] = []
     best: dict[str, Any] | None = None
+    stall_kind: str | None = None  # "no_progress" or "creep" when STALLED (info["stall"])
 
     def finish(
         status: Status,
@@ -1917,7 +1918,6 @@ def solve(
     last: dict[str, Any] = {"step": None, "alpha": None, "qp": "-", "delta": None}
     progress: list[tuple[float, float]] = []  # (best KKT error, f) after each iteration
     shifts: list[float] = []  # the inertia correction delta of each iteration (0: none)
-    stall_kind = None
     it_shift = 0.0
     while True:
         kkt = S.kkt(pt, ye, yi, z)
