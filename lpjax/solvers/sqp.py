@@ -1946,25 +1946,18 @@ def solve(
             return finish(
                 Status.MAX_ITERATIONS, f"({o.max_iter} iterations).", k, pt, ye, yi, z, kkt, True
             )
+        stall: tuple[str, str] | None = None  # (kind, detail)
         w = o.stall_iterations
         if w and len(progress) > w:
             (e_then, f_then), (e_now, f_now) = progress[-1 - w], progress[-1]
             if e_now > 0.5 * e_then and abs(f_now - f_then) <= 1e-10 * max(1.0, abs(f_now)):
-                stall_kind = "no_progress"
-                return finish(
-                    Status.STALLED,
+                stall = (
+                    "no_progress",
                     f"(iterations {k - w} to {k}: best KKT error {e_now:.3e}, objective "
                     f"change {abs(f_now - f_then):.1e}).",
-                    k,
-                    pt,
-                    ye,
-                    yi,
-                    z,
-                    kkt,
-                    True,
                 )
         w = o.creep_iterations
-        if w and len(shifts) >= w and min(shifts[-w:]) > 0.0:
+        if stall is None and w and len(shifts) >= w and min(shifts[-w:]) > 0.0:
             (e_then, f_then), (e_now, f_now) = progress[-1 - w], progress[-1]
             df = abs(f_now - f_then)
             med = float(np.median(shifts[-w:]))
@@ -1973,20 +1966,15 @@ def solve(
                 and df <= o.creep_objective * max(1.0, abs(f_now))
                 and med >= o.creep_delta
             ):
-                stall_kind = "creep"
-                return finish(
-                    Status.STALLED,
+                stall = (
+                    "creep",
                     f"(creeping: over iterations {k - w} to {k} every Hessian needed the "
                     f"inertia correction (median delta {med:.1e}), best KKT error "
                     f"{e_now:.3e}, objective change {df:.1e}).",
-                    k,
-                    pt,
-                    ye,
-                    yi,
-                    z,
-                    kkt,
-                    True,
                 )
+        if stall is not None:
+            stall_kind, detail = stall
+            return finish(Status.STALLED, detail, k, pt, ye, yi, z, kkt, True)
         if S.remaining() <= 0:
             return finish(
                 Status.TIME_LIMIT,
