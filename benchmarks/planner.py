@@ -20,9 +20,10 @@ their ``unit``. What is measured (all on this machine, in this run):
   per scenario (status, cost, path length, T_f, dense min clearance).
 * ``planner.robustness``: ``--seeds`` perturbed initial guesses (the straight line with
   Gaussian noise on the interior control points: position sigma = 0.15 x the
-  start-goal distance, quaternion sigma = 0.15), each relaxed by the penalty phase and
-  then solved along the ladder by both solvers from the same point; a success is a
-  ladder that ends SOLVED. Target: SQP >= 18 of 20.
+  start-goal distance, quaternion sigma = 0.15), each relaxed by the penalty phase
+  (with its shortcuts: ``shortcuts`` counts those taken) and then solved along the
+  ladder by both solvers from the same point; a success is a ladder that ends
+  SOLVED. Target: SQP >= 18 of 20.
 * ``planner.scaling``: time per SQP iteration (median of the iteration table's time
   steps, 15 iterations at the first continuation stage) for 40, 80, 160, 320
   collocation nodes with as many control points, and the log-log slope (target <= 1.1).
@@ -153,7 +154,7 @@ def bench_robustness(name: str, seeds: int) -> None:
     costs: dict[str, list[float]] = {"sqp": [], "ipopt": []}
     for seed in range(seeds):
         guess = perturbed(pl, np.random.default_rng(seed))
-        x0, _ = pl.initial_point(guess)
+        x0, pinfo = pl.initial_point(guess)
         for solver in ("sqp", "ipopt"):
             r = ladder(pl, x0, solver)
             ok = r["status"] == "solved"
@@ -165,6 +166,7 @@ def bench_robustness(name: str, seeds: int) -> None:
                 scenario=name,
                 solver=solver,
                 seed=seed,
+                shortcuts=len(pinfo["shortcuts"]),
                 status=r["status"],
                 objective=r["objective"],
                 iterations=r["iterations"],

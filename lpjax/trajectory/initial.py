@@ -25,7 +25,20 @@ r"""Initial guesses for the planning NLP, without help from the user.
    inside the obstacle, also where the robot swallows the obstacle's centre (there the
    clearance is 0 with zero gradient). Curvature control points are projected onto
    their bounds after every step. The candidate with the smallest :math:`J` wins.
-4. **Closest points and multipliers** (:func:`closest_points`) from
+4. **Shortcuts** (part of :func:`penalty_phase`): the winner's control points
+   ``i+1 .. j-1`` are replaced by the straight segment (position and curvature linear,
+   quaternion normalised-linear) between control points ``i`` and ``j``, for every pair
+   ``(i, j)`` on a grid of about 25 control points, all scored by :math:`J` at once. If the
+   best lowers :math:`J` by at least ``PenaltyOptions.shortcut_gain`` (relative), it
+   replaces the winner and the batch is relaxed again (``steps`` more iterations), up to
+   ``shortcut_rounds`` times. This is the path shortcutting of sampling-based planners:
+   a penalty descent cannot take a path *through* an obstacle, so a start that winds
+   around an obstacle (a perturbed or hand-made guess) stays wound, in a local minimum
+   about three times longer than the detour (paper-bendable: path length 53-56 after
+   3000 Adam iterations from 4 of 20 perturbed starts, against 19.4), and the NLP solvers
+   started there crawl along the obstacle (SQP and IPOPT both ran into their iteration
+   limits). A shortcut that jumps over the winding removes it.
+5. **Closest points and multipliers** (:func:`closest_points`) from
    :func:`lpjax.collision.clearance.clearance` at the nodes, so that the NLP starts
    with auxiliary variables consistent with the poses.
 """
@@ -62,6 +75,7 @@ __all__ = [
     "closest_points",
     "detour_candidates",
     "penalty_phase",
+    "shortcut_pairs",
     "surface_margins",
 ]
 
@@ -79,6 +93,11 @@ class PenaltyOptions:
         quaternion_weight: weight of the mean (|q|^2 - 1)^2 [10].
         margin: target obstacle norm 1 + margin at the surface samples [0.05].
         surface_grid: grid points per face edge of the robot surface samples [6].
+        shortcut_rounds: at most this many accepted shortcuts (module doc, step 4);
+            0 switches shortcutting off [2].
+        shortcut_gain: a shortcut is taken only if it lowers the penalty objective by
+            at least this fraction [0.1] (a smooth path gains < 1% from a shortcut:
+            every small gain would cost another relaxation).
     """
 
     steps: int = 250
@@ -88,6 +107,17 @@ class PenaltyOptions:
     quaternion_weight: float = 10.0
     margin: float = 0.05
     surface_grid: int = 6
+    shortcut_rounds: int = 2
+    shortcut_gain: float = 0.1
+
+    def __post_init__(self) -> None:
+        rounds = self.shortcut_rounds
+        if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 0:
+            raise ValueError(
+                f"shortcut_rounds must be an integer >= 0, got {self.shortcut_rounds!r}"
+            )
+        if not (0.0 < float(self.shortcut_gain) < 1.0):
+            raise ValueError(f"shortcut_gain must be in (0, 1), got {self.shortcut_gain!r}")
 
 
 def _unit_surface(n: int, p: float) -> np.ndarray:
@@ -213,7 +243,8 @@ def penalty_phase(
     Returns:
         ``(guess, info)``; ``info`` has the per-candidate objectives, the smallest
         surface-sample obstacle norm of the winner (``min_margin``), the index of the
-        winner, the compile and run times.
+        winner, the compile and run times, and the accepted ``shortcuts`` (pair,
+        objective before, of the cut path, after the relaxation).
     """
     o = options if options is not None else PenaltyOptions()
     lay = tr.layout
@@ -230,23 +261,40 @@ def penalty_phase(
     t0 = time.perf_counter()
     pj = jnp.asarray(float(p))
     if key not in cache:
-        init, block, final = _penalty_runner(tr, o, jnp.asarray(xs[0]), n_s, lo, hi)
-        st0 = init(Z)
-        cache[key] = (init, block.lower(Z, st0, pj).compile(), final.lower(Z, pj).compile())
-    init, block, final = cache[key]
+        runner = _penalty_runner(tr, o, jnp.asarray(xs[0]), n_s, lo, hi)
+        st0 = runner["init"](Z)
+        runner["block"] = runner["block"].lower(Z, st0, pj).compile()
+        runner["final"] = runner["final"].lower(Z, pj).compile()
+        cache[key] = runner
     t1 = time.perf_counter()
     deadline = deadline + (t1 - t0)  # compilation does not count against the deadline
-    Zf, st = Z, init(Z)
-    steps = 0
-    while steps < o.steps:
-        Zf, st = block(Zf, st, pj)
-        steps += BLOCK
-        if time.perf_counter() > deadline:
-            break
-    J, cmin = final(Zf, pj)
-    J = np.asarray(J)
-    J = np.where(np.isfinite(J), J, np.inf)
+    runner = cache[key]
+    Zf, steps, stopped = _relax(runner, Z, pj, o.steps, deadline)
+    J, cmin = _objectives(runner, Zf, pj)
     best = int(np.argmin(J))
+    shortcuts: list[dict[str, Any]] = []
+    pairs = shortcut_pairs(tr.n_ctrl)
+    while len(shortcuts) < o.shortcut_rounds and not stopped and np.isfinite(J[best]):
+        skey = ("shortcut", tr.n_ctrl, o)  # shared by every batch size
+        if skey not in cache:
+            t2 = time.perf_counter()
+            cache[skey] = runner["make_score"](pairs).lower(Zf[best], pj).compile()
+            dt = time.perf_counter() - t2
+            t1 += dt  # compile time, not run time
+            deadline += dt
+        Js = np.asarray(cache[skey](Zf[best], pj))
+        Js = np.where(np.isfinite(Js), Js, np.inf)
+        k = int(np.argmin(Js))
+        if not Js[k] <= (1.0 - o.shortcut_gain) * J[best]:
+            break
+        i, j = (int(a) for a in pairs[k])
+        shortcuts.append({"pair": [i, j], "before": float(J[best]), "shortcut": float(Js[k])})
+        Zf = Zf.at[best].set(runner["cut"](Zf[best], jnp.asarray(pairs[k])))
+        Zf, more, stopped = _relax(runner, Zf, pj, o.steps, deadline)
+        steps += more
+        J, cmin = _objectives(runner, Zf, pj)
+        best = int(np.argmin(J))
+        shortcuts[-1]["after"] = float(J[best])
     x = np.asarray(xs[0]).copy()
     x[:n_s] = np.asarray(Zf[best])
     info = {
@@ -257,9 +305,39 @@ def penalty_phase(
         "seconds": time.perf_counter() - t1,
         "candidates": len(guesses),
         "steps": steps,
-        "stopped_early": steps < o.steps,
+        "stopped_early": stopped,
+        "shortcuts": shortcuts,
     }
     return tr.guess_from_x(x), info
+
+
+def shortcut_pairs(n_ctrl: int, grid: int = 25) -> np.ndarray:
+    """Control-point pairs ``(i, j)``, ``j - i >= 2``, on a grid of about ``grid``
+    control points (end points included): the candidate shortcuts, (S, 2)."""
+    stride = max(1, math.ceil((n_ctrl - 1) / (grid - 1)))
+    g = np.unique(np.r_[np.arange(0, n_ctrl, stride), n_ctrl - 1])
+    a, b = np.triu_indices(g.size, k=1)
+    pairs = np.stack([g[a], g[b]], axis=1)
+    return pairs[pairs[:, 1] - pairs[:, 0] >= 2]
+
+
+def _relax(runner: dict[str, Any], Z: Array, p: Array, steps: int, deadline: float):
+    """Adam from ``Z`` (fresh moments) for ``steps`` (in blocks); (Z, steps run, stopped
+    early by the deadline)."""
+    st = runner["init"](Z)
+    done = 0
+    while done < steps:
+        Z, st = runner["block"](Z, st, p)
+        done += BLOCK
+        if time.perf_counter() > deadline:
+            return Z, done, done < steps
+    return Z, done, False
+
+
+def _objectives(runner: dict[str, Any], Z: Array, p: Array) -> tuple[np.ndarray, Array]:
+    J, cmin = runner["final"](Z, p)
+    J = np.asarray(J)
+    return np.where(np.isfinite(J), J, np.inf), cmin
 
 
 def _penalty_runner(
@@ -307,7 +385,45 @@ def _penalty_runner(
     def final(Z: Array, p: Array) -> tuple[Array, Array]:
         return jax.vmap(lambda zz: objective(zz, p))(Z)
 
-    return opt.init, block, final
+    g = jnp.asarray(tr.spline.greville())
+    ctrl = jnp.arange(tr.n_ctrl)
+    sl = tr.layout.slices
+
+    def cut(z: Array, ij: Array) -> Array:
+        """Control points strictly between i and j on the segment from i to j."""
+        u = tr.unpack(x_full.at[:n_s].set(z))
+        i, j = ij[0], ij[1]
+        t = ((g - g[i]) / (g[j] - g[i]))[:, None]
+        inside = ((ctrl > i) & (ctrl < j))[:, None]
+        P, Q, K = u["P"], u["Q"], u["K"][:, None]
+        qi = Q[i] / jnp.linalg.norm(Q[i])
+        qj = Q[j] / jnp.linalg.norm(Q[j])
+        qj = jnp.where(jnp.dot(qi, qj) < 0.0, -qj, qj)  # the shorter arc
+        qt = (1.0 - t) * qi[None] + t * qj[None]  # |qt| >= 1/sqrt(2): qi . qj >= 0
+        P = jnp.where(inside, P[i][None] + t * (P[j] - P[i])[None], P)
+        Q = jnp.where(inside, qt / jnp.linalg.norm(qt, axis=1, keepdims=True), Q)
+        K = jnp.where(inside, K[i][None] + t * (K[j] - K[i])[None], K)[:, 0]
+        z = z.at[sl["pos"]].set(P[1:-1].reshape(-1)).at[sl["quat"]].set(Q[1:-1].reshape(-1))
+        if tr.layout.bendable:
+            z = z.at[sl["kappa"]].set(K[1:-1])
+        return z
+
+    def make_score(pairs: np.ndarray) -> Any:
+        pj = jnp.asarray(pairs)
+
+        @jax.jit
+        def score(z: Array, p: Array) -> Array:
+            return jax.lax.map(lambda ij: objective(cut(z, ij), p)[0], pj, batch_size=32)
+
+        return score
+
+    return {
+        "init": opt.init,
+        "block": block,
+        "final": final,
+        "cut": jax.jit(cut),
+        "make_score": make_score,
+    }
 
 
 @functools.partial(jax.jit, static_argnums=0)
