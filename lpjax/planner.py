@@ -11,8 +11,9 @@ The pipeline (the paper's section VII done as a library, DESIGN.md item 9):
    problem well posed (rotation and translation effort in tau, bending rate).
    Sparse Jacobian and Hessian patterns from the B-spline support.
 2. **Initial guess** (:mod:`lpjax.trajectory.initial`): the straight line and detours
-   around each obstacle it hits, relaxed by an optax penalty phase on the control
-   points; closest points and multipliers from :func:`lpjax.collision.clearance`.
+   around each obstacle it hits (or the user's guess), relaxed by an optax penalty
+   phase on the control points, with shortcuts that take out a winding around an
+   obstacle; closest points and multipliers from :func:`lpjax.collision.clearance`.
 3. **Continuation in p** (``PlannerSpec.p_schedule``, ratios <= 1.5, inserted where
    needed): each stage is solved by the SQP of :mod:`lpjax.solvers.sqp` (or IPOPT,
    ``solver="ipopt"``) warm-started with the previous stage's point and multipliers,
@@ -622,18 +623,32 @@ class Planner:
         stale = self.active & ~before
         return self.fresh_closest_points(x, p, cl, pairs=stale) if stale.any() else x
 
-    def wake_pairs(self, x: np.ndarray, p: float) -> tuple[int, np.ndarray]:
+    def wake_pairs(
+        self, x: np.ndarray, p: float, start: np.ndarray | None = None
+    ) -> tuple[int, np.ndarray, bool]:
         """Switch on the pairs whose clearance fell below :data:`WAKE_CLEARANCE` along
-        the solved path ``x``. Returns how many (0: nothing to re-solve) and ``x`` with
-        fresh closest points for them (:meth:`fresh_closest_points`)."""
+        the solved path ``x``. Returns how many (0: nothing to re-solve), the point
+        the re-solve starts from, and whether that is ``start``: ``x`` with fresh
+        closest points for them (:meth:`fresh_closest_points`), or, when ``start``
+        (the solve's starting point) is given and a woken pair's clearance along ``x``
+        is below 1, ``start`` with fresh closest points for them. Such a solve has run
+        the robot into an
+        obstacle it did not see; from there the re-solve would begin deep inside it
+        (paper-rigid, a perturbed start: infeasibility 0.92, then 1000 iterations
+        without a solution), while at ``start`` those pairs were clear by
+        :data:`ACTIVE_CLEARANCE`.
+        """
         if self.active is None or np.all(self.active):
-            return 0, x
+            return 0, x, False
         cl, near = self._node_clearance(x, p)
         wake = ~self.active & (near < WAKE_CLEARANCE)
         if not wake.any():
-            return 0, x
+            return 0, x, False
         self.active = self.active | wake
-        return int(np.sum(wake)), self.fresh_closest_points(x, p, cl, pairs=wake)
+        n = int(np.sum(wake))
+        if start is not None and np.min(near[wake]) < 1.0:
+            return n, self.fresh_closest_points(start, p, pairs=wake), True
+        return n, self.fresh_closest_points(x, p, cl, pairs=wake), False
 
     def stage_params(self, x: np.ndarray, p: float, margin: Any = None) -> dict[str, Any]:
         """The traced parameters of a solve started at ``x``: exponent, margins, and the
@@ -796,15 +811,22 @@ class Planner:
             out.append((r, rec))
             if k == MAX_RESOLVES or remaining() <= 0 or its >= int(spec.max_iterations):
                 break
-            woke, x_woke = self.wake_pairs(r.x, p) if np.isfinite(r.kkt.error) else (0, r.x)
+            woke, x_woke, restart = (0, r.x, False)
+            if np.isfinite(r.kkt.error):
+                woke, x_woke, restart = self.wake_pairs(r.x, p, start=x)
             st = _STATUS.get(r.status, r.status.value)
             if woke:
-                rec["note"] = f"p = {p:g}: {woke} collision pairs switched on again"
+                rec["note"] = f"p = {p:g}: {woke} collision pairs switched on again" + (
+                    " (they collided: re-solved from the solve's start)" if restart else ""
+                )
                 say(
                     f"  {woke} switched-off collision pairs came within clearance "
                     f"{WAKE_CLEARANCE:g}: switched on, re-solving p = {p:g}"
+                    + (" from the start of that solve (they collided)" if restart else "")
                 )
-                x, y = x_woke, r
+                x = x_woke
+                if not restart:
+                    y = r
                 continue
             if r.success or r.status not in _RECENTRE or not np.isfinite(r.kkt.error):
                 break

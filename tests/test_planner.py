@@ -203,7 +203,7 @@ def test_a_creeping_filter_stage_falls_back_at_once(monkeypatch):
         )
 
     monkeypatch.setattr(pl, "solve_stage", fake)
-    monkeypatch.setattr(pl, "wake_pairs", lambda x, p: (0, x))
+    monkeypatch.setattr(pl, "wake_pairs", lambda x, p, start=None: (0, x, False))
     kind = "creep"
     out = pl.run_stage(np.zeros(4), 4.0)
     assert calls == ["filter", "merit"] and out[-1][0].success
@@ -272,8 +272,8 @@ def test_far_collision_pairs_are_switched_off_and_woken_when_close(rigid):
     np.testing.assert_array_equal(pl.active, near < ACTIVE_CLEARANCE)
     assert pl.active.any() and not pl.active.all()
     pl.active = np.zeros_like(pl.active)  # all off: the close ones must wake
-    woke, xw = pl.wake_pairs(x, p)
-    assert woke == int(np.sum(near < WAKE_CLEARANCE)) > 0
+    woke, xw, restart = pl.wake_pairs(x, p)
+    assert woke == int(np.sum(near < WAKE_CLEARANCE)) > 0 and not restart
     np.testing.assert_array_equal(pl.active, near < WAKE_CLEARANCE)
     # only the woken pairs got fresh closest points
     vw, v0 = tr.unpack(xw)["v"], tr.unpack(x)["v"]
@@ -281,6 +281,27 @@ def test_far_collision_pairs_are_switched_off_and_woken_when_close(rigid):
     assert pl.wake_pairs(x, p)[0] == 0  # nothing left to wake
     prm = pl.stage_params(x, p)
     np.testing.assert_array_equal(prm["active"], pl.active.astype(float))
+
+    # a solve that ran the robot into an obstacle through switched-off pairs: the
+    # re-solve starts from the solve's start (given), with fresh points for them
+    n_s = tr.layout.slices["v"].start
+    inside = x.copy()
+    inside[tr.layout.slices["pos"]] *= 0.2  # towards the obstacle's centre (origin)
+    _, near_in = pl._node_clearance(inside, p)
+    pl.active = np.zeros_like(pl.active)
+    woken = near_in < WAKE_CLEARANCE
+    assert np.min(near_in[woken]) < 1.0
+    woke, xs, restart = pl.wake_pairs(inside, p, start=x)
+    assert restart and woke == int(np.sum(woken))
+    np.testing.assert_array_equal(xs[:n_s], x[:n_s])  # the start's path
+    ref = pl.fresh_closest_points(x, p)
+    np.testing.assert_allclose(tr.unpack(xs)["v"][woken], tr.unpack(ref)["v"][woken])
+    np.testing.assert_array_equal(tr.unpack(xs)["v"][~woken], tr.unpack(x)["v"][~woken])
+    # without a start the re-solve begins where that solve ended
+    pl.active = np.zeros_like(pl.active)
+    woke, xe, restart = pl.wake_pairs(inside, p)
+    assert not restart and woke == int(np.sum(woken))
+    np.testing.assert_array_equal(xe[:n_s], inside[:n_s])
 
 
 def test_rigid_controls_within_the_paper_bounds(rigid):
