@@ -96,7 +96,9 @@ merit line search (:meth:`lpjax.planner.Planner.run_stage`). On HS7 it takes 34
 iterations against 8 (an excursion to large infeasibility that theta_max allows).
 paper-bendable's perturbed starts 13 and 14 crept under the filter (``creep_iterations``
 now ends that, and the planner falls back to merit at once): 13 is then solved, 14
-stalls in the cost-64 basin where starts 0 and 5 end too.
+stalled in the cost-64 basin where starts 0 and 5 ended too (a path wound around the
+box, which the penalty phase's shortcuts now take out before the SQP starts:
+:mod:`lpjax.trajectory.initial`).
 
 **Accuracy / polishing**: OSQP's tolerance is ``qp_eps_factor`` times the KKT error
 (clipped to ``[qp_eps_min, qp_eps_max]``), so it tightens as the iterates converge.
