@@ -12,7 +12,12 @@ import pytest
 
 from lpjax.planner import Planner
 from lpjax.scenarios import load_scenario
-from lpjax.trajectory.initial import PenaltyOptions, penalty_phase, shortcut_pairs
+from lpjax.trajectory.initial import (
+    PenaltyOptions,
+    _penalty_runner,
+    penalty_phase,
+    shortcut_pairs,
+)
 from lpjax.trajectory.transcription import SplineGuess
 
 
@@ -74,17 +79,15 @@ def test_the_smooth_default_start_takes_no_shortcut(rigid):
 
 
 def test_a_cut_puts_the_skipped_control_points_on_the_segment(rigid):
-    pl, tr = rigid
-    p0 = pl.schedule[0]
+    _, tr = rigid
     guess = _wound(tr)
     guess.quaternion[1:-1] += 0.3 * np.random.default_rng(0).standard_normal((38, 4))
-    _, info = penalty_phase(tr, [guess], p0, PenaltyOptions(steps=25, shortcut_rounds=0))
-    runner = next(v for k, v in tr._jit_cache.items() if k[0] == "penalty")
     n_s = tr.layout.slices["v"].start
-    z = jnp.asarray(tr.pack(guess, np.zeros((tr.n_nodes, tr.n_obs, 3)), s=1.0)[:n_s])
-    i, j = 5, 17
     x = np.asarray(tr.pack(guess, np.zeros((tr.n_nodes, tr.n_obs, 3)), s=1.0))
-    x[:n_s] = np.asarray(runner["cut"](z, jnp.asarray([i, j])))
+    inf = np.full(n_s, np.inf)
+    runner = _penalty_runner(tr, PenaltyOptions(), jnp.asarray(x), n_s, -inf, inf)
+    i, j = 5, 17
+    x[:n_s] = np.asarray(runner["cut"](jnp.asarray(x[:n_s]), jnp.asarray([i, j])))
     new = tr.guess_from_x(x)
     g = tr.spline.greville()
     t = (g[i + 1 : j] - g[i]) / (g[j] - g[i])

@@ -256,7 +256,16 @@ def penalty_phase(
     if lay.bendable:
         assert tr.kappa_bound is not None
         lo[lay.slices["kappa"]], hi[lay.slices["kappa"]] = tr.kappa_bound
-    key = ("penalty", Z.shape, o)
+    # what the compiled functions depend on (not steps or the shortcut settings)
+    okey = (
+        o.learning_rate,
+        o.collision_weight,
+        o.lateral_weight,
+        o.quaternion_weight,
+        o.margin,
+        o.surface_grid,
+    )
+    key = ("penalty", Z.shape, okey)
     cache = tr.__dict__.setdefault("_jit_cache", {})
     t0 = time.perf_counter()
     pj = jnp.asarray(float(p))
@@ -275,7 +284,7 @@ def penalty_phase(
     shortcuts: list[dict[str, Any]] = []
     pairs = shortcut_pairs(tr.n_ctrl)
     while len(shortcuts) < o.shortcut_rounds and not stopped and np.isfinite(J[best]):
-        skey = ("shortcut", tr.n_ctrl, o)  # shared by every batch size
+        skey = ("shortcut", tr.n_ctrl, okey)  # shared by every batch size
         if skey not in cache:
             t2 = time.perf_counter()
             cache[skey] = runner["make_score"](pairs).lower(Zf[best], pj).compile()
