@@ -1321,11 +1321,20 @@ def plan(
         f"{pinfo.get('min_dense_clearance', float('nan')):.4f} (dense) "
         f"({time.perf_counter() - t0:.1f} s)"
     )
+    cuts = [
+        f"control points {c['pair'][0]}-{c['pair'][1]} (penalty objective "
+        f"{c['before']:.4g} -> {c['after']:.4g})"
+        for c in pinfo.get("shortcuts", [])
+    ]
+    if cuts:
+        log(f"  shortcuts: {'; '.join(cuts)}")
     pl_.compile(x)
 
     history: list[dict[str, Any]] = []
     stages: list[dict[str, Any]] = []
     notes = list(tr.notes)
+    if cuts:
+        notes.append(f"penalty phase: the path was shortcut between {'; '.join(cuts)}")
     if pinfo.get("stopped_early"):
         notes.append(
             f"penalty phase stopped after {pinfo['steps']} Adam steps: time limit of "

@@ -15,6 +15,7 @@ from lpjax.scenarios import load_scenario
 from lpjax.trajectory.initial import (
     PenaltyOptions,
     _penalty_runner,
+    detour_candidates,
     penalty_phase,
     shortcut_pairs,
 )
@@ -73,9 +74,10 @@ def test_a_start_wound_around_the_obstacle_is_unwound_by_a_shortcut(rigid):
 
 
 def test_the_smooth_default_start_takes_no_shortcut(rigid):
-    pl, _ = rigid
-    _, info = pl.initial_point()
-    assert info["shortcuts"] == []
+    pl, tr = rigid
+    p0 = pl.schedule[0]
+    _, info = penalty_phase(tr, detour_candidates(tr, p0), p0)  # Planner.initial_point's
+    assert info["shortcuts"] == [] and info["candidates"] == 7
 
 
 def test_a_cut_puts_the_skipped_control_points_on_the_segment(rigid):
