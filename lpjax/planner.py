@@ -44,7 +44,8 @@ The pipeline (the paper's section VII done as a library, DESIGN.md item 9):
    Pairs far from contact are switched off (:meth:`Planner.prepare_stage`): their
    closest-point equations are often the degenerate ones, and they constrain the
    path's orientation without protecting anything. Pairs that come close during a
-   solve are switched on again and the stage re-solved (:meth:`Planner.wake_pairs`).
+   solve are switched on again and the stage re-solved (:meth:`Planner.wake_pairs`),
+   from that solve's start when the path ran into them.
 4. **Safety between the nodes**: :func:`lpjax.collision.clearance.clearance` at
    ``dense_samples`` points in every interval between nodes. Where a sample is unsafe
    (clearance < 1, or its Newton solve did not converge twice) the planner inserts a
@@ -632,11 +633,11 @@ class Planner:
         closest points for them (:meth:`fresh_closest_points`), or, when ``start``
         (the solve's starting point) is given and a woken pair's clearance along ``x``
         is below 1, ``start`` with fresh closest points for them. Such a solve has run
-        the robot into an
-        obstacle it did not see; from there the re-solve would begin deep inside it
-        (paper-rigid, a perturbed start: infeasibility 0.92, then 1000 iterations
-        without a solution), while at ``start`` those pairs were clear by
-        :data:`ACTIVE_CLEARANCE`.
+        the robot into an obstacle it did not see; from there the re-solve would begin
+        deep inside it (paper-rigid, a perturbed start: infeasibility 0.92, then 1000
+        iterations without a solution), while at ``start`` those pairs were clear by
+        :data:`ACTIVE_CLEARANCE`. The re-solve from ``start`` is warm-started with that
+        solve's multipliers, not the collided ones.
         """
         if self.active is None or np.all(self.active):
             return 0, x, False
