@@ -256,14 +256,13 @@ def penalty_phase(
     if lay.bendable:
         assert tr.kappa_bound is not None
         lo[lay.slices["kappa"]], hi[lay.slices["kappa"]] = tr.kappa_bound
-    # what the compiled functions depend on (not steps or the shortcut settings)
-    okey = (
-        o.learning_rate,
-        o.collision_weight,
-        o.lateral_weight,
-        o.quaternion_weight,
-        o.margin,
-        o.surface_grid,
+    # what the compiled functions depend on: every option but the loop settings (a
+    # new objective option is part of the key without being listed here)
+    okey = dataclasses.replace(
+        o,
+        steps=PenaltyOptions.steps,
+        shortcut_rounds=PenaltyOptions.shortcut_rounds,
+        shortcut_gain=PenaltyOptions.shortcut_gain,
     )
     key = ("penalty", Z.shape, okey)
     cache = tr.__dict__.setdefault("_jit_cache", {})
