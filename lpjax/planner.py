@@ -743,7 +743,8 @@ class Planner:
         The SQP solves use :data:`STAGE_GLOBALIZATION` (the filter line search); when
         they end without success (other than a time limit or proven infeasibility),
         the stage is solved once more from its start with the l1 merit line search,
-        with its own ``planner.max_iterations``, and those solves are appended. A
+        with what is left of the stage's ``planner.max_iterations`` (none left: no
+        fallback), and those solves are appended. A
         filter solve that creeps (STALLED with ``info["stall"] == "creep"``: every
         Hessian shifted, :class:`~lpjax.solvers.SQPOptions` ``creep_iterations``) goes
         to that fallback at once instead of being re-centred.
@@ -751,14 +752,17 @@ class Planner:
         say = log if log is not None else (lambda *a, **k: None)
         glob = self.sqp_options.get("globalization", STAGE_GLOBALIZATION)
         active0 = None if self.active is None else self.active.copy()
-        out = self._stage_solves(x, p, y0, margin, solver, verbose, remaining, say, glob)
+        budget = int(self.scenario.planner.max_iterations)
+        out = self._stage_solves(x, p, y0, margin, solver, verbose, remaining, say, glob, budget)
         r = out[-1][0]
+        used = sum(s.iterations for s, _ in out)
         if (
             solver == "sqp"
             and glob == "filter"
             and not r.success
             and r.status not in (Status.TIME_LIMIT, Status.INFEASIBLE)
             and remaining() > 0
+            and used < int(self.scenario.planner.max_iterations)
         ):
             st = _STATUS.get(r.status, r.status.value)
             note = (
@@ -768,7 +772,9 @@ class Planner:
             out[-1][1]["note"] = note
             say(f"  {note}")
             self.active = active0  # the pairs of the stage's start (x has their points)
-            out += self._stage_solves(x, p, y0, margin, solver, verbose, remaining, say, "merit")
+            out += self._stage_solves(
+                x, p, y0, margin, solver, verbose, remaining, say, "merit", budget - used
+            )
         return out
 
     def _stage_solves(
@@ -782,14 +788,15 @@ class Planner:
         remaining: Callable[[], float],
         say: Callable[..., None],
         globalization: str,
+        budget: int,
     ) -> list[tuple[SolveResult, dict[str, Any]]]:
-        """The solve and re-solves of :meth:`run_stage` with one SQP line search."""
-        spec = self.scenario.planner
+        """The solve and re-solves of :meth:`run_stage` with one SQP line search, at
+        most ``budget`` iterations in all."""
         out: list[tuple[SolveResult, dict[str, Any]]] = []
         its = 0
         y = y0
         for k in range(MAX_RESOLVES + 1):
-            cap = int(spec.max_iterations) - its
+            cap = budget - its
             if k < MAX_RESOLVES:
                 cap = min(cap, RESOLVE_ITERATIONS)
             r = self.solve_stage(
@@ -810,7 +817,7 @@ class Planner:
                 "note": None,
             }
             out.append((r, rec))
-            if k == MAX_RESOLVES or remaining() <= 0 or its >= int(spec.max_iterations):
+            if k == MAX_RESOLVES or remaining() <= 0 or its >= budget:
                 break
             woke, x_woke, restart = (0, r.x, False)
             if np.isfinite(r.kkt.error):
