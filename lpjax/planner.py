@@ -87,6 +87,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -119,6 +120,10 @@ _CLEARANCE_COMPILED: set[tuple[Any, ...]] = set()
 
 #: Newton iterations of the clearance solver's second try on unconverged samples.
 RETRY_ITERATIONS = 40
+
+#: Clearance requests along the path are padded to a multiple of this many samples,
+#: and to at least the dense check's count (:meth:`Planner._clearance_size`).
+CLEARANCE_BLOCK = 512
 
 #: Dense-check deficit (1 - clearance) above which a node is inserted instead of
 #: raising margins (see :meth:`Planner.refine`).
@@ -906,7 +911,7 @@ class Planner:
         """:meth:`_clearance_at`; the first call of a configuration counts as compile
         time (it traces and compiles the clearance solver: tens of seconds; the run
         itself is well under a second)."""
-        key = (self.transcription.bendable, iterations, -(-np.asarray(tau).size // 128))
+        key = (self.transcription.bendable, iterations, self._clearance_size(np.size(tau)))
         t0 = time.perf_counter()
         out = self._clearance_at(guess, tau, p, iterations)
         dt = time.perf_counter() - t0
@@ -917,15 +922,22 @@ class Planner:
             self.compile_seconds += dt
         return out
 
+    def _clearance_size(self, k: int) -> int:
+        """Padded size of a request for ``k`` samples: a multiple of
+        :data:`CLEARANCE_BLOCK` and at least the dense check's sample count, so that
+        node-only requests (refinement, the result's collocation data) and the dense
+        checks, before and after refinements, share one compiled clearance solver (a
+        bent robot's costs 20-50 s to compile, per size)."""
+        size = max(int(k), self.dense_tau().size)
+        return -(-size // CLEARANCE_BLOCK) * CLEARANCE_BLOCK
+
     def _clearance_at(
         self, guess: SplineGuess, tau: np.ndarray, p: float, iterations: int | None
     ) -> dict[str, Any]:
         tr = self.transcription
         tau = np.asarray(tau, dtype=np.float64)
         k = tau.size
-        # pad to a multiple of 128 samples so that refinements (new node counts) reuse
-        # the compiled clearance solver
-        pad = -k % 128
+        pad = self._clearance_size(k) - k
         samp = tr.sample(guess, np.concatenate([tau, np.full(pad, tau[-1])]))
         pos = jnp.asarray(samp["position"])
         quat = jnp.asarray(samp["quaternion"])

@@ -434,6 +434,10 @@ def _penalty_runner(
     }
 
 
+#: :func:`closest_points` pads the nodes to a multiple of this.
+NODE_BLOCK = 64
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def _surface_points(
     bendable: bool,
@@ -506,20 +510,28 @@ def closest_points(
     kappa = np.asarray(s["curvature"], np.float64) if tr.bendable else np.zeros(tr.n_nodes)
     obs = [tr.obstacle(j, jnp.asarray(min(p, tr._obs[j]["p"]))) for j in range(tr.n_obs)]
     # one jitted call for all pairs (a Python loop of eager calls per pair took 2-8 s
-    # a call on paper-rigid, paper-bendable and cluttered-room; now ~0.03 s)
+    # a call on paper-rigid, paper-bendable and cluttered-room; now ~0.03 s), with the
+    # nodes padded to a multiple of NODE_BLOCK (repeats of the last node, dropped
+    # afterwards) so that node insertions do not recompile it
+    n = tr.n_nodes
+
+    def padded(a: np.ndarray) -> Array:
+        a = np.asarray(a, dtype=np.float64)
+        return jnp.asarray(np.concatenate([a, np.repeat(a[-1:], -n % NODE_BLOCK, axis=0)]))
+
     V, L = _surface_points(
         tr.bendable,
         tr.robot_shape(0.0, pr).half_lengths,
-        jnp.asarray(kappa),
+        padded(kappa),
         pr,
-        jnp.asarray(s["position"], jnp.float64),
-        jnp.asarray(s["quaternion"], jnp.float64),
+        padded(s["position"]),
+        padded(s["quaternion"]),
         jnp.stack([o.half_lengths for o, _ in obs]),
         jnp.stack([jnp.asarray(o.p, jnp.float64) for o, _ in obs]),
         jnp.stack([pose.position for _, pose in obs]),
         jnp.stack([pose.quaternion for _, pose in obs]),
-        jnp.asarray(V),
-        jnp.asarray(L),
+        padded(V),
+        padded(L),
     )
-    V, L = np.array(V), np.array(L)
+    V, L = np.array(V)[:n], np.array(L)[:n]
     return V, np.maximum(L, 1e-3)
