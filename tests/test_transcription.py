@@ -104,6 +104,42 @@ def test_path_along_the_heading_has_no_lateral_velocity(rigid):
     assert t[-1] == pytest.approx(5.0 / 30.0, rel=1e-12)
 
 
+def test_sample_matches_dense_basis_and_compiles_once_per_block(bendable):
+    """sample() against the dense basis matrix and the kinematics one sample at a
+    time, for sample counts on both sides of a padding block; counts within one block
+    share a compiled program."""
+    from lpjax.trajectory import transcription as trm
+
+    tr, _prm, _ = bendable
+    g = tr.guess_from_x(_random_x(tr, np.random.default_rng(3), scale=0.3))
+    block = trm.SAMPLE_BLOCK
+    sizes = []
+    for k in (1, 7, block, 3 * block + 1):
+        tau = np.sort(np.random.default_rng(k).uniform(0.0, 1.0, k))
+        s = tr.sample(g, tau)
+        sizes.append(trm._sample_kernel._cache_size())
+        B0, B1 = tr.spline.matrix(tau, 0), tr.spline.matrix(tau, 1)
+        q, dq = B0 @ g.quaternion, B1 @ g.quaternion
+        np.testing.assert_allclose(s["tau"], tau, rtol=0, atol=0)
+        np.testing.assert_allclose(s["position"], B0 @ g.position, atol=1e-12)
+        np.testing.assert_allclose(s["dposition"], B1 @ g.position, atol=1e-11)
+        np.testing.assert_allclose(s["curvature"], B0 @ g.curvature, atol=1e-12)
+        np.testing.assert_allclose(s["quat_norm"], np.linalg.norm(q, axis=1), atol=1e-12)
+        np.testing.assert_allclose(
+            s["quaternion"], q / np.linalg.norm(q, axis=1)[:, None], atol=1e-12
+        )
+        for i in (0, k - 1):
+            vb = np.asarray(body_velocity(jnp.asarray(q[i]), jnp.asarray(B1[i] @ g.position)))
+            np.testing.assert_allclose(s["u_tau"][i], vb @ tr.axes[0], atol=1e-10)
+            np.testing.assert_allclose(s["lateral_tau"][i], tr.axes[1:] @ vb, atol=1e-10)
+            w = np.asarray(body_rates(jnp.asarray(q[i]), jnp.asarray(dq[i])))
+            np.testing.assert_allclose(s["omega_tau"][i], w, atol=1e-10)
+    # 1, 7 and `block` samples: one program; `3 block + 1` (padded to 4 blocks): another
+    assert sizes[1] == sizes[0] and sizes[2] == sizes[0] and sizes[3] == sizes[0] + 1, sizes
+    with pytest.raises(ValueError, match="tau"):
+        tr.sample(g, [])
+
+
 def test_boundary_poses_are_fixed_by_elimination(rigid, bendable):
     for tr, _prm, _ in (rigid, bendable):
         x = _random_x(tr, np.random.default_rng(5), scale=0.3)

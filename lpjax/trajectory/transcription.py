@@ -759,25 +759,33 @@ class Transcription:
         return SplineGuess(P, Q, K)
 
     def sample(self, guess: SplineGuess, tau: Any) -> dict[str, np.ndarray]:
-        """Position, normalised quaternion, curvature and tau-rates at samples ``tau``."""
-        b0 = self.spline.basis(tau, 0)
-        b1 = self.spline.basis(tau, 1)
-        P, Q, K = (jnp.asarray(a) for a in (guess.position, guess.quaternion, guess.curvature))
-        pos, dpos = b0.evaluate(P), b1.evaluate(P)
-        q, dq = b0.evaluate(Q), b1.evaluate(Q)
-        vb = jax.vmap(body_velocity)(q, dpos)
-        wt = jax.vmap(body_rates)(q, dq)
-        return {
-            "tau": np.asarray(b0.tau),
-            "position": np.asarray(pos),
-            "dposition": np.asarray(dpos),
-            "quaternion": np.asarray(quat_normalize(q)),
-            "quat_norm": np.asarray(jnp.linalg.norm(q, axis=-1)),
-            "curvature": np.asarray(b0.evaluate(K)),
-            "u_tau": np.asarray(vb @ jnp.asarray(self.axes[0])),
-            "lateral_tau": np.asarray(vb @ jnp.asarray(self.axes[1:].T)),
-            "omega_tau": np.asarray(wt),
-        }
+        """Position, normalised quaternion, curvature and tau-rates at samples ``tau``.
+
+        One compiled call (:func:`_sample_kernel`); the samples are padded to a multiple
+        of :data:`SAMPLE_BLOCK` so that every length up to the next multiple shares it
+        (called eagerly op by op this would compile some 40 small programs for every
+        new number of samples).
+        """
+        tau = np.asarray(tau, dtype=np.float64).reshape(-1)
+        k = tau.size
+        if k == 0:
+            raise ValueError("tau: expected at least one sample time, got none")
+        padded = np.concatenate([tau, np.full(-k % SAMPLE_BLOCK, tau[-1])])
+        b0 = self.spline.basis(padded, 0)
+        b1 = self.spline.basis(padded, 1)
+        out = _sample_kernel(
+            jnp.asarray(b0.indices),
+            jnp.asarray(b0.weights),
+            jnp.asarray(b1.indices),
+            jnp.asarray(b1.weights),
+            jnp.asarray(guess.position, dtype=jnp.float64),
+            jnp.asarray(guess.quaternion, dtype=jnp.float64),
+            jnp.asarray(guess.curvature, dtype=jnp.float64),
+            jnp.asarray(self.axes),
+        )
+        res = {key: np.asarray(val)[:k] for key, val in out.items()}
+        res["tau"] = np.asarray(b0.tau)[:k]
+        return res
 
     def required_time_scale(self, samples: dict[str, np.ndarray]) -> np.ndarray:
         """Smallest dt/dtau at each sample for which u and omega obey their bounds.
@@ -811,3 +819,32 @@ class Transcription:
         s = np.maximum(s, 1e-9 * max(float(np.max(s, initial=0.0)), 1e-9))
         t = np.concatenate([[0.0], np.cumsum(0.5 * (s[1:] + s[:-1]) * np.diff(tau))])
         return s, t
+
+
+#: Sample counts are padded to a multiple of this in :meth:`Transcription.sample`.
+SAMPLE_BLOCK = 128
+
+
+@jax.jit
+def _sample_kernel(
+    i0: Any, w0: Any, i1: Any, w1: Any, P: Any, Q: Any, K: Any, axes: Any
+) -> dict[str, Any]:
+    """:meth:`Transcription.sample` for banded bases ``(indices, weights)`` of values
+    (``i0, w0``) and first derivatives (``i1, w1``); ``axes`` = (e0, e1, e2) rows."""
+
+    def ev(idx: Any, w: Any, ctrl: Any) -> Any:
+        return jnp.sum(ctrl[idx] * w.reshape(w.shape + (1,) * (ctrl.ndim - 1)), axis=1)
+
+    pos, dpos = ev(i0, w0, P), ev(i1, w1, P)
+    q, dq = ev(i0, w0, Q), ev(i1, w1, Q)
+    vb = jax.vmap(body_velocity)(q, dpos)
+    return {
+        "position": pos,
+        "dposition": dpos,
+        "quaternion": quat_normalize(q),
+        "quat_norm": jnp.linalg.norm(q, axis=-1),
+        "curvature": ev(i0, w0, K),
+        "u_tau": vb @ axes[0],
+        "lateral_tau": vb @ axes[1:].T,
+        "omega_tau": jax.vmap(body_rates)(q, dq),
+    }
