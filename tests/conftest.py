@@ -18,6 +18,11 @@ os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR",
     str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax-compilation-cache"),
 )
+# Cache every program, not only those that took >= 1 s (JAX's default): the many
+# small programs of eager array code and of the mid-sized jitted helpers cost 0.05-1 s
+# each to compile and are compiled again by every worker, notebook kernel and CLI
+# subprocess; reading one back is a few milliseconds.
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402
 
