@@ -1106,7 +1106,11 @@ class Planner:
         """Pure (unsmoothed) path length and paper cost, and the regulariser."""
         tr = self.transcription
         prm = tr.default_params(p=p)
-        terms = {k: float(v) for k, v in tr.objective_terms(jnp.asarray(x), prm).items()}
+        # one compiled call per transcription (eager, the terms compile ~40 small programs)
+        cache = tr.__dict__.setdefault("_jit_cache", {})
+        if "objective_terms" not in cache:
+            cache["objective_terms"] = jax.jit(tr.objective_terms)
+        terms = {k: float(v) for k, v in cache["objective_terms"](jnp.asarray(x), prm).items()}
         g = tr.guess_from_x(x)
         # path length: fine Gauss quadrature of |p'| (independent of the time map)
         xg, wg = np.polynomial.legendre.leggauss(8)
