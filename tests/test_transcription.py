@@ -138,6 +138,8 @@ def test_sample_matches_dense_basis_and_compiles_once_per_block(bendable):
     assert sizes[1] == sizes[0] and sizes[2] == sizes[0] and sizes[3] == sizes[0] + 1, sizes
     with pytest.raises(ValueError, match="tau"):
         tr.sample(g, [])
+    with pytest.raises(ValueError, match="guess.position"):
+        tr.sample(SplineGuess(g.position[:-1], g.quaternion, g.curvature), [0.5])
 
 
 def test_boundary_poses_are_fixed_by_elimination(rigid, bendable):

@@ -770,6 +770,16 @@ class Transcription:
         k = tau.size
         if k == 0:
             raise ValueError("tau: expected at least one sample time, got none")
+        for name, a, tail in (
+            ("position", guess.position, (3,)),
+            ("quaternion", guess.quaternion, (4,)),
+            ("curvature", guess.curvature, ()),
+        ):
+            if np.shape(a) != (self.n_ctrl,) + tail:  # a gather would clamp, not fail
+                raise ValueError(
+                    f"guess.{name}: expected shape {(self.n_ctrl,) + tail} (one row per "
+                    f"control point), got {np.shape(a)}"
+                )
         padded = np.concatenate([tau, np.full(-k % SAMPLE_BLOCK, tau[-1])])
         b0 = self.spline.basis(padded, 0)
         b1 = self.spline.basis(padded, 1)
