@@ -43,6 +43,7 @@ __all__ = [
     "BandedBasis",
     "basis_matrix",
     "banded_basis",
+    "banded_evaluate",
     "clamped_knots",
     "convex_hull_bounds",
     "derivative_control_points",
@@ -157,6 +158,15 @@ def _local_basis(t: np.ndarray, degree: int, tau: np.ndarray, deriv: int) -> np.
     return cur
 
 
+def banded_evaluate(indices: Array, weights: Array, ctrl: Array) -> Array:
+    """``sum_r weights[i, r] ctrl[indices[i, r]]``: (K, d+1) indices and weights,
+    ``ctrl`` (n_ctrl, ...) -> (K, ...). Traceable in all three (a compiled caller can
+    pass the basis of any sample times as arguments)."""
+    g = ctrl[indices]  # (K, d+1, ...)
+    w = weights.reshape(weights.shape + (1,) * (ctrl.ndim - 1))
+    return jnp.sum(g * w, axis=1)
+
+
 @dataclasses.dataclass(frozen=True)
 class BandedBasis:
     """Banded B-spline basis at fixed samples: ``s(tau_i) = sum_r w[i, r] P[first[i] + r]``.
@@ -191,9 +201,7 @@ class BandedBasis:
             raise ValueError(
                 f"ctrl: expected {self.n_ctrl} control points along axis 0, got {ctrl.shape}"
             )
-        g = ctrl[jnp.asarray(self.indices)]  # (K, d+1, ...)
-        w = jnp.asarray(self.weights).reshape(self.weights.shape + (1,) * (ctrl.ndim - 1))
-        return jnp.sum(g * w, axis=1)
+        return banded_evaluate(jnp.asarray(self.indices), jnp.asarray(self.weights), ctrl)
 
     def dense(self) -> np.ndarray:
         """The dense (K, n_ctrl) basis matrix."""

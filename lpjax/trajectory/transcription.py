@@ -84,7 +84,7 @@ from ..geometry.shapes import BentCuboid, Cuboid, max_valid_curvature
 from ..scenarios.model import Scenario
 from ..se3 import Pose, quat_normalize
 from ..solvers.nlp import NLP
-from .bspline import BSpline
+from .bspline import BSpline, banded_evaluate
 from .kinematics import body_rates, body_velocity, lateral_axes, slerp
 
 Array = jax.Array
@@ -842,18 +842,15 @@ def _sample_kernel(
     """:meth:`Transcription.sample` for banded bases ``(indices, weights)`` of values
     (``i0, w0``) and first derivatives (``i1, w1``); ``axes`` = (e0, e1, e2) rows."""
 
-    def ev(idx: Any, w: Any, ctrl: Any) -> Any:
-        return jnp.sum(ctrl[idx] * w.reshape(w.shape + (1,) * (ctrl.ndim - 1)), axis=1)
-
-    pos, dpos = ev(i0, w0, P), ev(i1, w1, P)
-    q, dq = ev(i0, w0, Q), ev(i1, w1, Q)
+    pos, dpos = banded_evaluate(i0, w0, P), banded_evaluate(i1, w1, P)
+    q, dq = banded_evaluate(i0, w0, Q), banded_evaluate(i1, w1, Q)
     vb = jax.vmap(body_velocity)(q, dpos)
     return {
         "position": pos,
         "dposition": dpos,
         "quaternion": quat_normalize(q),
         "quat_norm": jnp.linalg.norm(q, axis=-1),
-        "curvature": ev(i0, w0, K),
+        "curvature": banded_evaluate(i0, w0, K),
         "u_tau": vb @ axes[0],
         "lateral_tau": vb @ axes[1:].T,
         "omega_tau": jax.vmap(body_rates)(q, dq),
