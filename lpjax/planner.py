@@ -767,7 +767,7 @@ class Planner:
             and not r.success
             and r.status not in (Status.TIME_LIMIT, Status.INFEASIBLE)
             and remaining() > 0
-            and used < int(self.scenario.planner.max_iterations)
+            and used < budget
         ):
             st = _STATUS.get(r.status, r.status.value)
             note = (
