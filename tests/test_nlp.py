@@ -4,6 +4,8 @@ Every derivative is checked against an independent reference: dense ``jax.jacfwd
 ``jax.hessian`` and central finite differences of the Lagrangian gradient.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,6 +13,7 @@ import pytest
 import scipy.sparse as sp
 
 from lpjax.solvers import NLP, Status, compile_nlp, detect_sparsity, kkt_residuals
+from lpjax.solvers.nlp import LocalHessian
 
 N = 40  # banded test problem: N points + one global variable (like a free final time)
 
@@ -188,6 +191,111 @@ def test_compile_report_and_validation(banded):
         compile_nlp(NLP(lambda x, p: x, 2), cache=False)
     with pytest.raises(ValueError, match="1-D"):
         compile_nlp(NLP(lambda x, p: x[0], 2, c_eq=lambda x, p: jnp.outer(x, x)), cache=False)
+
+
+# ------------------------------------------------------------------- local Hessian terms
+def _banded_local(pattern_fn=None):
+    """The banded problem's Lagrangian split into local terms of affine coordinates:
+    (u[i+1] - u[i])^2 t (weights +1/-1 on two variables), w cos(u[i]), the equality
+    rows' -w t sin(u[i+1]) (their linear part drops out), and the rest (t^2 and the
+    inequalities) compressed on its own pattern."""
+    n, t = N + 1, N
+    i = np.arange(N - 1)
+    fam_a = (
+        np.stack(
+            [np.stack([i + 1, i], 1), np.stack([np.full(N - 1, t), np.full(N - 1, -1)], 1)], 1
+        ),
+        np.stack([np.tile([1.0, -1.0], (N - 1, 1)), np.tile([1.0, 0.0], (N - 1, 1))], 1),
+    )
+    fam_b = (
+        np.stack([np.arange(N), np.full(N, -1)], 1)[:, None, :],
+        np.tile([1.0, 0.0], (N, 1))[:, None, :],
+    )
+    j = np.arange(N - 2)
+    fam_c = (
+        np.stack(
+            [
+                np.stack([j + 1, np.full(N - 2, -1)], 1),
+                np.stack([np.full(N - 2, t), np.full(N - 2, -1)], 1),
+            ],
+            1,
+        ),
+        np.tile([[1.0, 0.0], [1.0, 0.0]], (N - 2, 1, 1)),
+    )
+
+    def blocks(x, ye, yi, sigma, p):
+        u, tt = x[:-1], x[-1]
+        za = jnp.stack([u[1:] - u[:-1], jnp.broadcast_to(tt, (N - 1,))], 1)
+        ha = jax.vmap(jax.hessian(lambda z: sigma * z[0] ** 2 * z[1]))(za)
+        hb = jax.vmap(jax.hessian(lambda z: sigma * p["w"] * jnp.cos(z[0])))(u[:, None])
+        zc = jnp.stack([u[1:-1], jnp.broadcast_to(tt, (N - 2,))], 1)
+        hc = jax.vmap(jax.hessian(lambda z, y: y * p["w"] * z[1] * jnp.sin(z[0])))(zc, ye)
+        return ha, hb, hc
+
+    def rest(x, ye, yi, sigma, p):
+        return sigma * x[-1] ** 2 - yi @ _banded_in(x, p)
+
+    rp = np.zeros((n, n), dtype=bool)
+    rp[i, i + 1] = rp[i + 1, i] = True
+    rp[0, 0] = rp[t, t] = True
+    return LocalHessian(
+        blocks=blocks,
+        index=(fam_a[0], fam_b[0], fam_c[0]),
+        weight=(fam_a[1], fam_b[1], fam_c[1]),
+        rest=rest,
+        rest_sparsity=rp,
+    )
+
+
+def test_local_hessian_terms_give_the_same_exact_hessian(banded):
+    nlp, c = banded
+    full = np.ones((N + 1, N + 1), dtype=bool)  # a pattern that covers both parts
+    loc = compile_nlp(
+        _banded_nlp(hess_sparsity=full, local_hessian=_banded_local()), PARAMS, cache=False
+    )
+    assert loc.n_seeds["hess"] <= 4  # the rest alone: a tridiagonal pattern
+    assert loc.n_seeds["hess_blocks"] == [f"{N - 1}x(2x2)", f"{N}x(1x1)", f"{N - 2}x(2x2)"]
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        x = rng.uniform(-1, 1, N + 1)
+        ye, yi = rng.standard_normal(c.m_eq), rng.standard_normal(c.m_in)
+        Hd = np.asarray(jax.hessian(_lagrangian)(jnp.asarray(x), ye, yi, 0.6, PARAMS))
+        H = loc.hess_lag(x, ye, yi, PARAMS, obj_factor=0.6).toarray()
+        np.testing.assert_allclose(H, Hd, rtol=1e-12, atol=1e-12)
+    # with the local terms' weights zeroed the Hessian is wrong: they are not ignored
+    bad = dataclasses.replace(_banded_local(), weight=tuple(w * 0 for w in _banded_local().weight))
+    loc_bad = compile_nlp(_banded_nlp(hess_sparsity=full, local_hessian=bad), PARAMS, cache=False)
+    x = rng.uniform(-1, 1, N + 1)
+    assert not np.allclose(
+        loc_bad.hess_lag(x, np.ones(c.m_eq), np.ones(c.m_in), PARAMS).toarray(),
+        c.hess_lag(x, np.ones(c.m_eq), np.ones(c.m_in), PARAMS).toarray(),
+    )
+
+
+def test_local_hessian_validation(banded):
+    lh = _banded_local()
+    full = np.ones((N + 1, N + 1), dtype=bool)
+    with pytest.raises(ValueError, match="explicit hess_sparsity"):
+        _banded_nlp(local_hessian=lh)
+    with pytest.raises(ValueError, match="same shape"):
+        _banded_nlp(
+            hess_sparsity=full,
+            local_hessian=dataclasses.replace(lh, weight=(lh.weight[0][:, :1],) + lh.weight[1:]),
+        )
+    with pytest.raises(ValueError, match=r"lie in \[-1, 41\)"):
+        idx = (lh.index[0] + 100,) + lh.index[1:]
+        _banded_nlp(hess_sparsity=full, local_hessian=dataclasses.replace(lh, index=idx))
+    with pytest.raises(ValueError, match="together"):
+        _banded_nlp(hess_sparsity=full, local_hessian=dataclasses.replace(lh, rest=None))
+    diag = np.eye(N + 1, dtype=bool)  # misses the couplings of the local terms
+    with pytest.raises(ValueError, match="every entry of the local Hessian terms"):
+        compile_nlp(
+            _banded_nlp(hess_sparsity=diag | lh.rest_sparsity, local_hessian=lh),
+            PARAMS,
+            cache=False,
+        )
+    with pytest.raises(ValueError, match="must contain local_hessian.rest_sparsity"):
+        compile_nlp(_banded_nlp(hess_sparsity=diag, local_hessian=lh), PARAMS, cache=False)
 
 
 def test_kkt_residuals_sign_convention():

@@ -250,14 +250,46 @@ def test_jacobian_matches_finite_differences(which, request):
         assert g @ d == pytest.approx(fd, rel=1e-6, abs=1e-7)
 
 
-@pytest.mark.parametrize("which", DENSE)
+@pytest.fixture(scope="module")
+def several_projection():
+    """Three obstacles of three kinds (pairs ordered node-major), the projection form."""
+    tr = Transcription(
+        load_scenario("spheres-ellipsoids"),
+        collocation=5,
+        control_points=6,
+        p_min=4,
+        constraint_form="projection",
+    )
+    prm = tr.default_params(p=6.0)
+    x = _random_x(tr, np.random.default_rng(2))
+    return tr, prm, compile_nlp(tr.nlp, prm, x, cache=False)
+
+
+@pytest.mark.parametrize("which", DENSE + ["several_projection"])
 def test_hessian_matches_dense_and_finite_differences(which, request):
+    """The NLP's Hessian (local blocks scattered into the sparse pattern,
+    ``Transcription._local_hessian``), with a third of the pairs switched off, against
+    central differences of the Lagrangian gradient (from the compiled first
+    derivatives, which do not use the local blocks) and, for the paper's robots, the
+    dense ``jax.hessian`` of the whole Lagrangian."""
     tr, prm, cn = request.getfixturevalue(which)
+    assert cn.n_seeds["hess"] == 0 and len(cn.n_seeds["hess_blocks"]) == 3
     rng = np.random.default_rng(13)
     x = _random_x(tr, rng, scale=0.2)
+    active = (np.arange(tr.n_nodes * tr.n_obs) % 3 != 1).reshape(tr.n_nodes, tr.n_obs)
+    v_ref = np.asarray(tr.unpack(x)["v"]) + 0.1
+    prm = tr.default_params(p=float(prm["p_robot"]), active=active, v_ref=v_ref)
     ye = rng.standard_normal(cn.m_eq)
     yi = rng.uniform(0, 1, cn.m_in)
     H = cn.hess_lag(x, ye, yi, prm).toarray()
+    h = 1e-5
+    for _ in range(3):
+        d = rng.standard_normal(x.size)
+        fd = cn.lagrangian_gradient(x + h * d, ye, yi, prm)
+        fd = fd - cn.lagrangian_gradient(x - h * d, ye, yi, prm)
+        np.testing.assert_allclose(H @ d, fd / (2 * h), rtol=1e-5, atol=1e-5)
+    if which not in DENSE:  # (compiling the dense Hessian of 3 obstacles takes ~20 s)
+        return
 
     def lag(x):
         return tr.objective(x, prm) - ye @ tr.c_eq(x, prm) - yi @ tr.c_in(x, prm)
@@ -265,12 +297,6 @@ def test_hessian_matches_dense_and_finite_differences(which, request):
     Hd = np.asarray(jax.jit(jax.hessian(lag))(jnp.asarray(x)))
     np.testing.assert_allclose(H, Hd, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(Hd).max()))
     assert not np.any((Hd != 0) & ~tr.hessian_pattern().toarray())
-    grad = jax.jit(jax.grad(lag))
-    h = 1e-5
-    for _ in range(3):
-        d = rng.standard_normal(x.size)
-        fd = np.asarray(grad(jnp.asarray(x + h * d))) - np.asarray(grad(jnp.asarray(x - h * d)))
-        np.testing.assert_allclose(H @ d, fd / (2 * h), rtol=1e-5, atol=1e-5)
 
 
 def test_jacobian_compression_does_not_grow_with_the_nodes():

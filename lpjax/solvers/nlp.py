@@ -68,6 +68,7 @@ jax.config.update("jax_enable_x64", True)
 __all__ = [
     "NLP",
     "CompiledNLP",
+    "LocalHessian",
     "KKTResiduals",
     "SolveResult",
     "Status",
@@ -255,6 +256,54 @@ def _bounds(v: Any, n: int, fill: float, name: str) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class LocalHessian:
+    r"""A Lagrangian made of many small local terms, for an exact Hessian at low cost.
+
+    The Lagrangian (the sign convention of the module docstring) is split as
+
+    .. math::
+
+        L(x) = L_{\text{rest}}(x) + \sum_{g} \sum_{k=1}^{K_g} \ell_{g,k}(z_{g,k}),
+        \qquad z_{g,k,a} = \sum_{s} w_{g,k,a,s}\, x_{i_{g,k,a,s}} + \text{const},
+
+    in families ``g`` of terms, each :math:`\ell_{g,k}` a function of ``d_g`` local
+    coordinates :math:`z_{g,k}` that are *affine* in :math:`x` (e.g. B-spline values
+    at one collocation node and that node's auxiliary variables). Then
+
+    .. math::
+
+        \nabla^2 L = \nabla^2 L_{\text{rest}}
+        + \sum_{g,k} A_{g,k}^\top \nabla^2 \ell_{g,k}(z_{g,k}) A_{g,k} ,
+
+    where :math:`A_{g,k}` holds the weights :math:`w`. ``blocks`` returns the small
+    dense Hessians :math:`\nabla^2 \ell_{g,k}` (e.g. ``jax.vmap(jax.hessian(...))``:
+    ``d_g`` products of one small function, batched over ``k``), which are scattered
+    into the sparse pattern; :math:`\nabla^2 L_{\text{rest}}` (if any) is compressed
+    as usual, with the colouring of its own pattern. The cost no longer grows with
+    the number of colours of the whole Hessian (75 for paper-rigid, 267 for
+    curved-passage), and the compiled program is a few small vmapped Hessians.
+
+    Attributes:
+        blocks: ``blocks(x, y_eq, y_in, sigma, params)`` -> a tuple of arrays
+            ``(K_g, d_g, d_g)``, the Hessians of the local terms with respect to their
+            own coordinates, one array per family.
+        index: tuple of ``(K_g, d_g, r_g)`` int arrays, the variable behind each
+            coefficient (``-1``: none, i.e. a constant or padding).
+        weight: tuple of ``(K_g, d_g, r_g)`` float arrays, the coefficients :math:`w`.
+        rest: ``rest(x, y_eq, y_in, sigma, params) -> ()``, the Lagrangian without the
+            local terms (with its objective factor and multiplier signs), or ``None``
+            when the local terms are the whole Lagrangian.
+        rest_sparsity: ``(n, n)`` pattern of the Hessian of ``rest`` (with ``rest``).
+    """
+
+    blocks: Callable[..., Any]
+    index: tuple[np.ndarray, ...]
+    weight: tuple[np.ndarray, ...]
+    rest: Callable[..., Any] | None = None
+    rest_sparsity: SparsitySpec = None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class NLP:
     r"""A smooth NLP :math:`\min f \;\text{s.t.}\; c_E = 0,\ c_I \ge 0,\ l \le x \le u`.
 
@@ -270,6 +319,9 @@ class NLP:
             ``"dense"`` uses a dense pattern.
         hess_sparsity: ``(n, n)`` pattern of the Lagrangian Hessian (symmetrised
             internally, diagonal always included), ``None`` (detect) or ``"dense"``.
+        local_hessian: optional :class:`LocalHessian`, the Lagrangian's split into
+            local terms (``hess_sparsity`` must then be given and cover both parts);
+            ``None`` compresses the whole Hessian.
         name: label used in logs.
 
     The functions must be pure and jit-compatible; ``params`` is any pytree (passed
@@ -287,6 +339,7 @@ class NLP:
     jac_sparsity_eq: SparsitySpec = None
     jac_sparsity_in: SparsitySpec = None
     hess_sparsity: SparsitySpec = None
+    local_hessian: LocalHessian | None = None
     name: str = "nlp"
 
     def __post_init__(self) -> None:
@@ -306,6 +359,27 @@ class NLP:
             raise ValueError(f"lb > ub at index {j}: {lb[j]} > {ub[j]}")
         object.__setattr__(self, "lb", lb)
         object.__setattr__(self, "ub", ub)
+        lh = self.local_hessian
+        if lh is not None:
+            if not isinstance(lh, LocalHessian):
+                raise ValueError("local_hessian must be a LocalHessian or None")
+            if self.hess_sparsity is None:
+                raise ValueError("local_hessian needs an explicit hess_sparsity")
+            if len(lh.index) != len(lh.weight):
+                raise ValueError("local_hessian.index and .weight: one array per family")
+            for g, (idx, w) in enumerate(zip(lh.index, lh.weight, strict=True)):
+                idx, w = np.asarray(idx), np.asarray(w)
+                if idx.ndim != 3 or w.shape != idx.shape:
+                    raise ValueError(
+                        f"local_hessian.index[{g}] and .weight[{g}] must have the same "
+                        f"shape (K, d, r), got {idx.shape} and {w.shape}"
+                    )
+                if idx.size and (idx.min() < -1 or idx.max() >= self.n):
+                    raise ValueError(
+                        f"local_hessian.index[{g}]: entries must lie in [-1, {self.n})"
+                    )
+            if (lh.rest is None) != (lh.rest_sparsity is None):
+                raise ValueError("local_hessian: give rest and rest_sparsity together")
 
 
 # ----------------------------------------------------------------------------------------
@@ -545,6 +619,55 @@ def _compressed_jacobian(fun: Callable[[Any], Any], x: Any, plan: _JacPlan) -> t
     return fun(x), jnp.zeros((0,), dtype=x.dtype)
 
 
+def _positions(upper: sp.csc_matrix, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Index of each entry ``(rows[i], cols[i])`` in the CSC data of ``upper`` (-1: absent)."""
+    if rows.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    ri, cj = _csc_coords(upper)
+    n = upper.shape[0]
+    keys = cj * n + ri  # CSC order: sorted when indices are sorted
+    want = cols.astype(np.int64) * n + rows.astype(np.int64)
+    at = np.searchsorted(keys, want)
+    at_c = np.minimum(at, keys.size - 1)
+    return np.where((at < keys.size) & (keys[at_c] == want), at_c, -1)
+
+
+def _local_scatter(
+    upper: sp.csc_matrix, index: np.ndarray, weight: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r"""Scatter plan of :math:`\sum_k A_k^\top h_k A_k` into the upper-triangle data.
+
+    For every block ``k`` and local pair ``(a, b)`` with coefficients ``(s, t)``, the
+    product :math:`w_{k,a,s} w_{k,b,t} h_{k,a,b}` goes to entry
+    :math:`(i_{k,a,s}, i_{k,b,t})` when that lies in the upper triangle (the mirrored
+    term lands in the lower one and is dropped; on the diagonal both count). Returns
+    ``(src, dst, coef)``: flat index into ``h``, data position, coefficient.
+    """
+    idx = np.asarray(index, dtype=np.int64)
+    w = np.asarray(weight, dtype=np.float64)
+    K, d, r = idx.shape
+    ia = idx[:, :, :, None, None]  # (K, d, r, 1, 1)
+    ib = idx[:, None, None, :, :]  # (K, 1, 1, d, r)
+    keep = (ia >= 0) & (ib >= 0) & (ia <= ib)
+    coef = w[:, :, :, None, None] * w[:, None, None, :, :]
+    keep &= coef != 0.0
+    src = (
+        np.arange(K)[:, None, None, None, None] * d * d
+        + np.arange(d)[None, :, None, None, None] * d
+        + np.arange(d)[None, None, None, :, None]
+    )
+    shape = (K, d, r, d, r)
+    rows = np.broadcast_to(ia, shape)[keep]
+    cols = np.broadcast_to(ib, shape)[keep]
+    dst = _positions(upper, rows, cols)
+    if np.any(dst < 0):
+        raise ValueError(
+            "hess_sparsity must contain every entry of the local Hessian terms "
+            f"({int(np.sum(dst < 0))} products outside it)"
+        )
+    return np.broadcast_to(src, shape)[keep], dst, np.broadcast_to(coef, shape)[keep]
+
+
 def _params_key(params: Any) -> Any:
     return jax.tree_util.tree_structure(params)
 
@@ -647,22 +770,56 @@ class CompiledNLP:
         # ---- colouring ----
         self._jplan_eq = _jac_plan(self.jac_eq_pattern)
         self._jplan_in = _jac_plan(self.jac_in_pattern)
-        colours, dense = _hessian_colouring(full)
         upper = sp.csc_matrix(sp.triu(full, format="csc"))
         upper.sort_indices()
         self.hess_pattern = upper
         ri, cj = _csc_coords(upper)
-        direct = dense[cj] | ~dense[ri]
-        src_row = np.where(direct, ri, cj)
-        src_col = np.where(direct, colours[cj], colours[ri])
-        hp = int(colours.max()) + 1
+        local = nlp.local_hessian
+        if local is None:
+            compressed = full
+        elif local.rest is None:
+            compressed = sp.csc_matrix((n, n), dtype=bool)
+        else:
+            rest = _pattern(local.rest_sparsity, (n, n), "local_hessian.rest_sparsity")
+            assert rest is not None
+            compressed = sp.csc_matrix(
+                (rest + rest.T + sp.identity(n, format="csc", dtype=bool)).astype(bool)
+            )
+        if compressed.nnz:
+            colours, dense = _hessian_colouring(compressed)
+        else:
+            colours, dense = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool)
+        # compressed entries: those of the upper triangle of `compressed`, found in the
+        # (larger or equal) global pattern `upper`
+        cu = sp.csc_matrix(sp.triu(compressed, format="csc"))
+        cu.sort_indices()
+        c_ri, c_cj = _csc_coords(cu)
+        pos_c = _positions(upper, c_ri, c_cj)
+        if np.any(pos_c < 0):
+            raise ValueError(
+                "hess_sparsity must contain local_hessian.rest_sparsity "
+                f"({int(np.sum(pos_c < 0))} entries outside it)"
+            )
+        direct = dense[c_cj] | ~dense[c_ri]
+        src_row = np.where(direct, c_ri, c_cj)
+        src_col = np.where(direct, colours[c_cj], colours[c_ri])
+        hp = int(colours.max()) + 1 if compressed.nnz else 0
         self._hess_seeds = _seed_matrix(colours)
         self._hess_gather = src_row * hp + src_col
+        self._hess_rest_pos = pos_c
+        if local is not None:
+            self._local_scatter = [
+                _local_scatter(upper, i, w) for i, w in zip(local.index, local.weight, strict=True)
+            ]
         self.n_seeds = {
             "jac_eq": self._jplan_eq.n_seeds,
             "jac_in": self._jplan_in.n_seeds,
             "hess": hp,
         }
+        if local is not None:  # local Hessian blocks, by size d
+            self.n_seeds["hess_blocks"] = [
+                f"{np.shape(i)[0]}x({np.shape(i)[1]}x{np.shape(i)[1]})" for i in local.index
+            ]
         self.jac_modes = {"jac_eq": self._jplan_eq.mode, "jac_in": self._jplan_in.mode}
         # index of each diagonal entry in the upper-triangle data (for shifts)
         diag_mask = ri == cj
@@ -692,12 +849,29 @@ class CompiledNLP:
         def lagrangian(x: Any, ye: Any, yi: Any, sigma: Any, p: Any) -> Any:
             return sigma * f(x, p) - jnp.dot(ye, ceq(x, p)) - jnp.dot(yi, cin(x, p))
 
-        def hess(x: Any, ye: Any, yi: Any, sigma: Any, p: Any) -> Any:
-            counts["hess"] += 1
-            grad_l = lambda x: jax.grad(lagrangian)(x, ye, yi, sigma, p)
+        nnz = upper.nnz
+        rest_pos = self._hess_rest_pos
+        rest_l = lagrangian if local is None else local.rest
+        scatter = None if local is None else self._local_scatter
+
+        def compressed_hess(x: Any, ye: Any, yi: Any, sigma: Any, p: Any) -> Any:
+            grad_l = lambda x: jax.grad(rest_l)(x, ye, yi, sigma, p)
             _, hvp = jax.linearize(grad_l, x)
             b = jax.vmap(hvp, in_axes=1, out_axes=1)(jnp.asarray(hseeds))
             return b.reshape(-1)[hgather]
+
+        def hess(x: Any, ye: Any, yi: Any, sigma: Any, p: Any) -> Any:
+            counts["hess"] += 1
+            if scatter is None:
+                return compressed_hess(x, ye, yi, sigma, p)
+            out = jnp.zeros(nnz, dtype=jnp.float64)
+            if rest_l is not None:
+                out = out.at[rest_pos].add(compressed_hess(x, ye, yi, sigma, p))
+            hs = local.blocks(x, ye, yi, sigma, p)
+            for h, (src, dst, coef) in zip(hs, scatter, strict=True):
+                h = jnp.asarray(h, dtype=jnp.float64)
+                out = out.at[dst].add(coef * h.reshape(-1)[src])
+            return out
 
         self._fc = jax.jit(fc)
         self._derivs = jax.jit(derivs)
