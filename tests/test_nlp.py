@@ -13,7 +13,7 @@ import pytest
 import scipy.sparse as sp
 
 from lpjax.solvers import NLP, Status, compile_nlp, detect_sparsity, kkt_residuals
-from lpjax.solvers.nlp import LocalHessian
+from lpjax.solvers.nlp import LocalConstraints, LocalHessian
 
 N = 40  # banded test problem: N points + one global variable (like a free final time)
 
@@ -296,6 +296,89 @@ def test_local_hessian_validation(banded):
         )
     with pytest.raises(ValueError, match="must contain local_hessian.rest_sparsity"):
         compile_nlp(_banded_nlp(hess_sparsity=diag, local_hessian=lh), PARAMS, cache=False)
+
+
+def _banded_local_constraints():
+    """The banded problem's rows as local blocks: the equality rows of (u[i], u[i+1],
+    u[i+2], t), the inequality rows u[i+1] u[i] + 1 of (u[i], u[i+1]) and 4 - u[0]^2;
+    rows listed in a shuffled family order (inequalities first)."""
+    t = N
+    i2 = np.arange(N - 2)
+    eq_idx = np.stack([i2, i2 + 1, i2 + 2, np.full(N - 2, t)], 1)[:, :, None]
+    i1 = np.arange(N - 1)
+    in_idx = np.stack([i1, i1 + 1], 1)[:, :, None]
+
+    def blocks(x, p):
+        u, tt = x[:-1], x[-1]
+
+        def eq(z):
+            c = z[2:3] - 2.0 * z[1:2] + z[0:1] - p["w"] * z[3] * jnp.sin(z[1:2])
+            return c, c
+
+        def pr(z):
+            c = z[1:2] * z[0:1] + 1.0
+            return c, c
+
+        def last(z):
+            c = 4.0 - z[0:1] ** 2
+            return c, c
+
+        ze = jnp.stack([u[:-2], u[1:-1], u[2:], jnp.broadcast_to(tt, (N - 2,))], 1)
+        zi = jnp.stack([u[:-1], u[1:]], 1)
+        je, ve = jax.vmap(jax.jacfwd(eq, has_aux=True))(ze)
+        ji, vi = jax.vmap(jax.jacfwd(pr, has_aux=True))(zi)
+        jl, vl = jax.jacfwd(last, has_aux=True)(u[:1])
+        return (vi, ji), (ve, je), (vl[None], jl[None])
+
+    m_eq = N - 2
+    return LocalConstraints(
+        blocks=blocks,
+        index=(in_idx, eq_idx, np.zeros((1, 1, 1), dtype=np.int64)),
+        weight=(np.ones(in_idx.shape), np.ones(eq_idx.shape), np.ones((1, 1, 1))),
+        rows=(m_eq + i1[:, None], i2[:, None], np.array([[m_eq + N - 1]])),
+        structure=(np.ones((1, 2), bool), np.ones((1, 4), bool), np.ones((1, 1), bool)),
+    )
+
+
+def test_local_constraint_blocks_give_the_same_values_and_jacobians(banded):
+    nlp, c = banded
+    kw = dict(jac_sparsity_eq=c.jac_eq_pattern, jac_sparsity_in=c.jac_in_pattern)
+    loc = compile_nlp(
+        _banded_nlp(local_constraints=_banded_local_constraints(), **kw), PARAMS, cache=False
+    )
+    assert loc.jac_modes == {"jac_eq": "local", "jac_in": "local"}
+    assert loc.n_seeds["jac_blocks"] == [f"{N - 1}x(1x2)", f"{N - 2}x(1x4)", "1x(1x1)"]
+    rng = np.random.default_rng(6)
+    for _ in range(3):
+        x = rng.uniform(-1, 1, N + 1)
+        for a, b in zip(loc.eval_derivs(x, PARAMS), c.eval_derivs(x, PARAMS), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
+        ce, ci = loc.constraints(x, PARAMS)  # the values from c_eq / c_in (fc)
+        np.testing.assert_allclose(loc.eval_derivs(x, PARAMS)[2], ce, rtol=1e-14)
+        np.testing.assert_allclose(loc.eval_derivs(x, PARAMS)[3], ci, rtol=1e-14)
+
+
+def test_local_constraints_validation(banded):
+    _, c = banded
+    lc = _banded_local_constraints()
+    kw = dict(jac_sparsity_eq=c.jac_eq_pattern, jac_sparsity_in=c.jac_in_pattern)
+    with pytest.raises(ValueError, match="explicit Jacobian sparsity"):
+        _banded_nlp(local_constraints=lc)
+    with pytest.raises(ValueError, match="per family"):
+        _banded_nlp(local_constraints=dataclasses.replace(lc, rows=lc.rows[:2]), **kw)
+    with pytest.raises(ValueError, match="do not fit"):
+        bad = dataclasses.replace(lc, structure=(np.ones((2, 2), bool),) + lc.structure[1:])
+        _banded_nlp(local_constraints=bad, **kw)
+    rows = (lc.rows[0], lc.rows[1] * 0, lc.rows[2])  # equality rows 1.. missing, row 0 repeated
+    with pytest.raises(ValueError, match="exactly once"):
+        compile_nlp(
+            _banded_nlp(local_constraints=dataclasses.replace(lc, rows=rows), **kw),
+            PARAMS,
+            cache=False,
+        )
+    narrow = dict(kw, jac_sparsity_eq=sp.eye(N - 2, N + 1, format="csc"))
+    with pytest.raises(ValueError, match="jac_sparsity_eq must contain every entry"):
+        compile_nlp(_banded_nlp(local_constraints=lc, **narrow), PARAMS, cache=False)
 
 
 def test_kkt_residuals_sign_convention():

@@ -47,6 +47,21 @@ def bendable():
     return tr, prm, compile_nlp(tr.nlp, prm, x, cache=False)
 
 
+@pytest.fixture(scope="module")
+def several_projection():
+    """Three obstacles of three kinds (pairs ordered node-major), the projection form."""
+    tr = Transcription(
+        load_scenario("spheres-ellipsoids"),
+        collocation=5,
+        control_points=6,
+        p_min=4,
+        constraint_form="projection",
+    )
+    prm = tr.default_params(p=6.0)
+    x = _random_x(tr, np.random.default_rng(2))
+    return tr, prm, compile_nlp(tr.nlp, prm, x, cache=False)
+
+
 # ----------------------------------------------------------------------------- kinematics
 def test_lateral_axes_are_orthonormal():
     for e0 in ([1, 0, 0], [0, 1, 0], [0.0, 0.6, 0.8], [1, 1, 1]):
@@ -214,10 +229,22 @@ DENSE = ["rigid", "bendable"]
 
 @pytest.mark.parametrize("which", DENSE)
 def test_sparse_jacobians_equal_dense_and_patterns_cover_them(which, request):
+    """The Jacobians from local blocks (``Transcription._local_constraints``) against
+    dense ``jax.jacfwd`` of ``c_eq`` / ``c_in``, all pairs on and a third off; the
+    values that come with them equal ``c_eq`` / ``c_in`` (the ``fc`` program)."""
     tr, prm, cn = request.getfixturevalue(which)
+    assert cn.jac_modes == {"jac_eq": "local", "jac_in": "local"}
     rng = np.random.default_rng(11)
-    for _ in range(2):
+    off = (np.arange(tr.n_nodes * tr.n_obs) % 3 != 1).reshape(tr.n_nodes, tr.n_obs)
+    for active in (None, off):
         x = _random_x(tr, rng, scale=0.2)
+        if active is not None:
+            v_ref = np.asarray(tr.unpack(x)["v"]) + 0.1
+            prm = tr.default_params(p=float(prm["p_robot"]), active=active, v_ref=v_ref)
+        _, _, ce, ci, _, _ = cn.eval_derivs(x, prm)
+        ce0, ci0 = cn.constraints(x, prm)
+        np.testing.assert_allclose(ce, ce0, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(ci, ci0, rtol=1e-13, atol=1e-13)
         je, ji = _dense_jacobians(tr, prm, x)
         Je, Ji = cn.jacobians(x, prm)
         pe, pi = tr.jacobian_patterns()
@@ -236,7 +263,7 @@ def _check_jacobians_fd(cn, x, prm, d, h=1e-6):
     np.testing.assert_allclose(Ji @ d, (ci_p - ci_m) / (2 * h), rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("which", ["rigid", "bendable"])
+@pytest.mark.parametrize("which", ["rigid", "bendable", "several_projection"])
 def test_jacobian_matches_finite_differences(which, request):
     tr, prm, cn = request.getfixturevalue(which)
     rng = np.random.default_rng(12)
@@ -248,21 +275,6 @@ def test_jacobian_matches_finite_differences(which, request):
         g = cn.gradient(x, prm)
         fd = (cn.objective(x + h * d, prm) - cn.objective(x - h * d, prm)) / (2 * h)
         assert g @ d == pytest.approx(fd, rel=1e-6, abs=1e-7)
-
-
-@pytest.fixture(scope="module")
-def several_projection():
-    """Three obstacles of three kinds (pairs ordered node-major), the projection form."""
-    tr = Transcription(
-        load_scenario("spheres-ellipsoids"),
-        collocation=5,
-        control_points=6,
-        p_min=4,
-        constraint_form="projection",
-    )
-    prm = tr.default_params(p=6.0)
-    x = _random_x(tr, np.random.default_rng(2))
-    return tr, prm, compile_nlp(tr.nlp, prm, x, cache=False)
 
 
 @pytest.mark.parametrize("which", DENSE + ["several_projection"])

@@ -68,6 +68,7 @@ jax.config.update("jax_enable_x64", True)
 __all__ = [
     "NLP",
     "CompiledNLP",
+    "LocalConstraints",
     "LocalHessian",
     "KKTResiduals",
     "SolveResult",
@@ -304,6 +305,37 @@ class LocalHessian:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class LocalConstraints:
+    r"""Constraints made of small local blocks, for cheap exact sparse Jacobians.
+
+    As in :class:`LocalHessian`, each family ``g`` of blocks has local coordinates
+    :math:`z_{g,k} = A_{g,k} x + \text{const}` (``index``, ``weight``), and block
+    ``k`` computes ``R_g`` constraint rows as a function of :math:`z_{g,k}` alone, with
+    their small dense Jacobian :math:`\partial c / \partial z` (e.g. ``jax.jacfwd``:
+    ``d_g`` tangents, batched over ``k``); the sparse Jacobian is
+    :math:`(\partial c / \partial z) A`, scattered into the CSC patterns. Together the
+    blocks must produce every row of ``[c_eq; c_in]`` exactly once; ``c_eq`` and
+    ``c_in`` themselves are still used for the values alone (``fc``).
+
+    Attributes:
+        blocks: ``blocks(x, params)`` -> a tuple, per family, of ``(values (K_g, R_g),
+            jacobian (K_g, R_g, d_g))``.
+        index, weight: tuples of ``(K_g, d_g, r_g)`` arrays (see :class:`LocalHessian`).
+        rows: tuple of ``(K_g, R_g)`` int arrays: the row of each block output in the
+            stacked ``[c_eq; c_in]`` (``0 .. m_eq + m_in - 1``).
+        structure: tuple of ``(R_g, d_g)`` bool arrays: which local coordinates each
+            row of a block depends on (the others are structural zeros, left out of
+            the sparse pattern).
+    """
+
+    blocks: Callable[..., Any]
+    index: tuple[np.ndarray, ...]
+    weight: tuple[np.ndarray, ...]
+    rows: tuple[np.ndarray, ...]
+    structure: tuple[np.ndarray, ...]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class NLP:
     r"""A smooth NLP :math:`\min f \;\text{s.t.}\; c_E = 0,\ c_I \ge 0,\ l \le x \le u`.
 
@@ -322,6 +354,9 @@ class NLP:
         local_hessian: optional :class:`LocalHessian`, the Lagrangian's split into
             local terms (``hess_sparsity`` must then be given and cover both parts);
             ``None`` compresses the whole Hessian.
+        local_constraints: optional :class:`LocalConstraints`, the constraints as
+            local blocks (both Jacobian patterns must then be given); ``None``
+            compresses the Jacobians.
         name: label used in logs.
 
     The functions must be pure and jit-compatible; ``params`` is any pytree (passed
@@ -340,6 +375,7 @@ class NLP:
     jac_sparsity_in: SparsitySpec = None
     hess_sparsity: SparsitySpec = None
     local_hessian: LocalHessian | None = None
+    local_constraints: LocalConstraints | None = None
     name: str = "nlp"
 
     def __post_init__(self) -> None:
@@ -380,6 +416,32 @@ class NLP:
                     )
             if (lh.rest is None) != (lh.rest_sparsity is None):
                 raise ValueError("local_hessian: give rest and rest_sparsity together")
+        lc = self.local_constraints
+        if lc is not None:
+            if not isinstance(lc, LocalConstraints):
+                raise ValueError("local_constraints must be a LocalConstraints or None")
+            if self.jac_sparsity_eq is None or self.jac_sparsity_in is None:
+                raise ValueError("local_constraints needs explicit Jacobian sparsity patterns")
+            fams = (lc.index, lc.weight, lc.rows, lc.structure)
+            if len({len(f) for f in fams}) != 1:
+                raise ValueError("local_constraints: index, weight, rows, structure per family")
+            for g, (idx, w, rw, st) in enumerate(zip(*fams, strict=True)):
+                idx, w, rw, st = (np.asarray(a) for a in (idx, w, rw, st))
+                if idx.ndim != 3 or w.shape != idx.shape:
+                    raise ValueError(
+                        f"local_constraints.index[{g}] and .weight[{g}] must have the same "
+                        f"shape (K, d, r), got {idx.shape} and {w.shape}"
+                    )
+                if rw.shape[:1] != idx.shape[:1] or st.shape != (rw.shape[1], idx.shape[1]):
+                    raise ValueError(
+                        f"local_constraints family {g}: rows (K, R) = {rw.shape} and "
+                        f"structure (R, d) = {st.shape} do not fit index (K, d, r) = "
+                        f"{idx.shape}"
+                    )
+                if idx.size and (idx.min() < -1 or idx.max() >= self.n):
+                    raise ValueError(
+                        f"local_constraints.index[{g}]: entries must lie in [-1, {self.n})"
+                    )
 
 
 # ----------------------------------------------------------------------------------------
@@ -584,13 +646,15 @@ class _JacPlan:
     """How to evaluate one compressed Jacobian: mode, seeds and gather indices."""
 
     pattern: sp.csc_matrix
-    mode: str  # "fwd" (J @ S via jvp) or "rev" (S^T J via vjp) or "empty"
+    mode: str  # "fwd" (J @ S via jvp), "rev" (S^T J via vjp), "empty" or "local" (blocks)
     seeds: np.ndarray  # (n, p) for fwd, (p, m) for rev
     gather: np.ndarray  # flat indices into the compressed matrix, CSC order
 
     @property
     def n_seeds(self) -> int:
-        return 0 if self.mode == "empty" else int(self.seeds.shape[1 if self.mode == "fwd" else 0])
+        if self.mode in ("empty", "local"):
+            return 0
+        return int(self.seeds.shape[1 if self.mode == "fwd" else 0])
 
 
 def _jac_plan(pattern: sp.csc_matrix) -> _JacPlan:
@@ -666,6 +730,61 @@ def _local_scatter(
             f"({int(np.sum(dst < 0))} products outside it)"
         )
     return np.broadcast_to(src, shape)[keep], dst, np.broadcast_to(coef, shape)[keep]
+
+
+def _local_jacobian_plan(
+    lc: LocalConstraints, m_eq: int, pat_eq: sp.csc_matrix, pat_in: sp.csc_matrix
+) -> list[dict[str, np.ndarray]]:
+    r"""Scatter plans of the local constraint blocks into the two CSC patterns.
+
+        Block ``k`` of a family, row ``rho``, coordinate ``a``, coefficient ``s``:
+        :math:`J_{	ext{row}(k,
+    ho),\, i_{k,a,s}} \mathrel{+}= w_{k,a,s}\,
+        (\partial c_
+    ho / \partial z_a)`, for the coordinates the row depends on
+        (``structure``). Checks that the rows cover ``[c_eq; c_in]`` exactly once and that
+        every entry lies in the patterns.
+    """
+    m_all = m_eq + pat_in.shape[0]
+    all_rows = np.concatenate([np.asarray(r, dtype=np.int64).reshape(-1) for r in lc.rows])
+    if all_rows.size != m_all or not np.array_equal(np.sort(all_rows), np.arange(m_all)):
+        raise ValueError(
+            f"local_constraints.rows must cover the {m_all} rows of [c_eq; c_in] exactly "
+            f"once (got {all_rows.size} entries)"
+        )
+    plans = []
+    for idx, w, rw, st in zip(lc.index, lc.weight, lc.rows, lc.structure, strict=True):
+        idx = np.asarray(idx, dtype=np.int64)
+        w = np.asarray(w, dtype=np.float64)
+        rw = np.asarray(rw, dtype=np.int64)
+        st = np.asarray(st, dtype=bool)
+        K, d, r = idx.shape
+        R = rw.shape[1]
+        shape = (K, R, d, r)
+        row = np.broadcast_to(rw[:, :, None, None], shape)
+        col = np.broadcast_to(idx[:, None, :, :], shape)
+        coef = np.broadcast_to(w[:, None, :, :], shape)
+        keep = (col >= 0) & (coef != 0.0) & st[None, :, :, None]
+        src = np.broadcast_to(
+            (np.arange(K)[:, None, None, None] * R + np.arange(R)[None, :, None, None]) * d
+            + np.arange(d)[None, None, :, None],
+            shape,
+        )
+        plan: dict[str, np.ndarray] = {"rows": rw.reshape(-1)}
+        for name, pat, sel, off in (
+            ("eq", pat_eq, keep & (row < m_eq), 0),
+            ("in", pat_in, keep & (row >= m_eq), m_eq),
+        ):
+            dst = _positions(pat, row[sel] - off, col[sel])
+            if np.any(dst < 0):
+                raise ValueError(
+                    f"jac_sparsity_{name} must contain every entry of the local constraint "
+                    f"blocks ({int(np.sum(dst < 0))} outside it)"
+                )
+            plan[f"src_{name}"], plan[f"dst_{name}"] = src[sel], dst
+            plan[f"coef_{name}"] = coef[sel]
+        plans.append(plan)
+    return plans
 
 
 def _params_key(params: Any) -> Any:
@@ -767,9 +886,18 @@ class CompiledNLP:
         assert full is not None
         t_detect = time.perf_counter() - t0
 
-        # ---- colouring ----
-        self._jplan_eq = _jac_plan(self.jac_eq_pattern)
-        self._jplan_in = _jac_plan(self.jac_in_pattern)
+        # ---- colouring (or the local blocks' scatter plan) ----
+        lc = nlp.local_constraints
+        if lc is None:
+            self._jplan_eq = _jac_plan(self.jac_eq_pattern)
+            self._jplan_in = _jac_plan(self.jac_in_pattern)
+            self._local_jac = None
+        else:
+            empty = _JacPlan(sp.csc_matrix((0, n), dtype=bool), "local", np.zeros((n, 0)), None)
+            self._jplan_eq = self._jplan_in = empty
+            self._local_jac = _local_jacobian_plan(
+                lc, self.m_eq, self.jac_eq_pattern, self.jac_in_pattern
+            )
         upper = sp.csc_matrix(sp.triu(full, format="csc"))
         upper.sort_indices()
         self.hess_pattern = upper
@@ -816,6 +944,11 @@ class CompiledNLP:
             "jac_in": self._jplan_in.n_seeds,
             "hess": hp,
         }
+        if lc is not None:  # local constraint blocks: (K, R, d) per family
+            self.n_seeds["jac_blocks"] = [
+                f"{np.shape(r)[0]}x({np.shape(r)[1]}x{np.shape(i)[1]})"
+                for r, i in zip(lc.rows, lc.index, strict=True)
+            ]
         if local is not None:  # local Hessian blocks, by size d
             self.n_seeds["hess_blocks"] = [
                 f"{np.shape(i)[0]}x({np.shape(i)[1]}x{np.shape(i)[1]})" for i in local.index
@@ -839,12 +972,26 @@ class CompiledNLP:
                 jnp.asarray(cin(x, p), dtype=jnp.float64),
             )
 
+        m_eq, m_all = self.m_eq, self.m_eq + self.m_in
+        nnz_eq, nnz_in = self.jac_eq_pattern.nnz, self.jac_in_pattern.nnz
+        jplans = self._local_jac
+
         def derivs(x: Any, p: Any) -> Any:
             counts["derivs"] += 1
             fv, g = jax.value_and_grad(lambda x: jnp.asarray(f(x, p), dtype=jnp.float64))(x)
-            ce, je = _compressed_jacobian(lambda x: jnp.asarray(ceq(x, p), jnp.float64), x, jeq)
-            ci, ji = _compressed_jacobian(lambda x: jnp.asarray(cin(x, p), jnp.float64), x, jin)
-            return fv, g, ce, ci, je, ji
+            if jplans is None:
+                ce, je = _compressed_jacobian(lambda x: jnp.asarray(ceq(x, p), jnp.float64), x, jeq)
+                ci, ji = _compressed_jacobian(lambda x: jnp.asarray(cin(x, p), jnp.float64), x, jin)
+                return fv, g, ce, ci, je, ji
+            c = jnp.zeros(m_all, dtype=jnp.float64)
+            je = jnp.zeros(nnz_eq, dtype=jnp.float64)
+            ji = jnp.zeros(nnz_in, dtype=jnp.float64)
+            for (val, jac), pl in zip(lc.blocks(x, p), jplans, strict=True):
+                c = c.at[pl["rows"]].set(jnp.asarray(val, dtype=jnp.float64).reshape(-1))
+                jf = jnp.asarray(jac, dtype=jnp.float64).reshape(-1)
+                je = je.at[pl["dst_eq"]].add(pl["coef_eq"] * jf[pl["src_eq"]])
+                ji = ji.at[pl["dst_in"]].add(pl["coef_in"] * jf[pl["src_in"]])
+            return fv, g, c[:m_eq], c[m_eq:], je, ji
 
         def lagrangian(x: Any, ye: Any, yi: Any, sigma: Any, p: Any) -> Any:
             return sigma * f(x, p) - jnp.dot(ye, ceq(x, p)) - jnp.dot(yi, cin(x, p))

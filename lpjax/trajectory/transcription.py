@@ -70,6 +70,7 @@ number of directional derivatives independent of the number of nodes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -83,7 +84,7 @@ from ..collision.constraints import multiplier_residuals, paper_residuals
 from ..geometry.shapes import BentCuboid, Cuboid, max_valid_curvature
 from ..scenarios.model import Scenario
 from ..se3 import Pose, quat_normalize
-from ..solvers.nlp import NLP, LocalHessian
+from ..solvers.nlp import NLP, LocalConstraints, LocalHessian
 from .bspline import BSpline, banded_evaluate
 from .kinematics import body_rates, body_velocity, lateral_axes, slerp
 
@@ -496,31 +497,32 @@ class Transcription:
         """Stacked collision residuals: eq (N, M, 4), ineq (N, M, k')."""
         qn = quat_normalize(nodes["q"])
         p_r = jnp.asarray(prm["p_robot"], dtype=jnp.float64)
+        lam = u["lam"] if u["lam"] is not None else jnp.zeros((self.n_nodes, self.n_obs))
+        act = jnp.asarray(prm["active"], dtype=jnp.float64)
+        v_ref = jnp.asarray(prm["v_ref"], dtype=jnp.float64)
+        lam_ref = jnp.asarray(prm["lam_ref"], dtype=jnp.float64)
         eqs, ins = [], []
         for j in range(self.n_obs):
             obs, opose = self.obstacle(j, jnp.asarray(prm["p_obs"])[j])
 
-            def kern(pos, q, kappa, v, lam, margin, obs=obs, opose=opose):
-                return self._pair_residuals(pos, q, kappa, v, lam, margin, obs, opose, p_r)
+            def kern(pos, q, kappa, v, lam, a, margin, vr, lr, obs=obs, opose=opose):
+                return self._pair_rows(pos, q, kappa, v, lam, a, margin, vr, lr, obs, opose, p_r)
 
-            lam = u["lam"][:, j] if u["lam"] is not None else jnp.zeros(self.n_nodes)
             e, i = jax.vmap(kern)(
-                nodes["pos"], qn, nodes["kappa"], u["v"][:, j], lam, prm["margin"][:, j]
-            )
-            # switched-off pairs (see default_params): the auxiliaries are pinned
-            a = jnp.asarray(prm["active"], dtype=jnp.float64)[:, j, None]
-            last = (
-                lam - jnp.asarray(prm["lam_ref"], dtype=jnp.float64)[:, j]
-                if u["lam"] is not None
-                else jnp.zeros(self.n_nodes)
-            )
-            pinned = jnp.concatenate(
-                [u["v"][:, j] - jnp.asarray(prm["v_ref"], dtype=jnp.float64)[:, j], last[:, None]],
-                axis=1,
-            )
-            eqs.append(a * e + (1.0 - a) * pinned)
-            ins.append(a * i + (1.0 - a))
+                nodes["pos"], qn, nodes["kappa"], u["v"][:, j], lam[:, j], act[:, j],
+                prm["margin"][:, j], v_ref[:, j], lam_ref[:, j],
+            )  # fmt: skip
+            eqs.append(e)
+            ins.append(i)
         return jnp.stack(eqs, axis=1), jnp.stack(ins, axis=1)
+
+    def _pair_rows(self, pos, q, kappa, v, lam, a, margin, v_ref, lam_ref, obs, opose, p_r):
+        """(eq (4,), ineq (k',)) of one pair, switched off when ``a = 0`` (see
+        default_params: the auxiliaries are pinned, the inequalities are the constant 1)."""
+        e, i = self._pair_residuals(pos, q, kappa, v, lam, margin, obs, opose, p_r)
+        last = lam - lam_ref if self.form == "multiplier" else jnp.zeros(())
+        pinned = jnp.concatenate([v - v_ref, last[None]])
+        return a * e + (1.0 - a) * pinned, a * i + (1.0 - a)
 
     def _pair_residuals(self, pos, q, kappa, v, lam, margin, obs, opose, p_r):
         """(eq (4,), ineq (k',)) of one (node, obstacle) pair, ``q`` already normalised."""
@@ -757,6 +759,135 @@ class Transcription:
             lb[sl["lam"]] = 0.0
         return lb, ub
 
+    def _local_coords(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """``(index, weight)`` (K, d, r) of the local coordinates of each term family
+        (see :class:`~lpjax.solvers.nlp.LocalHessian`): ``pair`` (node-major),
+        ``quad`` (quadrature samples), ``node`` (nodes; the cost's curvature last)."""
+        lay = self.layout
+        N, M = self.n_nodes, self.n_obs
+        r = self.degree + 1
+
+        def spline_rows(basis, block: str) -> tuple[np.ndarray, np.ndarray]:
+            ctrl, wts = basis.indices, basis.weights  # (K, r)
+            inner = (ctrl >= 1) & (ctrl <= self.n_ctrl - 2)  # end points are fixed
+            safe = np.clip(ctrl - 1, 0, lay.n_int - 1)
+            ix = lay.index(block).reshape(lay.n_int, -1)[safe]  # (K, r, c)
+            ix = np.where(inner[:, :, None], ix, -1).transpose(0, 2, 1)  # (K, c, r)
+            w = np.where(inner, wts, 0.0)[:, None, :]
+            return ix, np.broadcast_to(w, ix.shape)
+
+        def aux_rows(ix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            # ix (K, c): coefficient 1 on one variable per coordinate, padded to r
+            out = np.full(ix.shape + (r,), -1, dtype=np.int64)
+            out[..., 0] = ix
+            w = np.zeros(ix.shape + (r,))
+            w[..., 0] = 1.0
+            return out, w
+
+        def family(parts):
+            return (
+                np.concatenate([a for a, _ in parts], axis=1),
+                np.concatenate([b for _, b in parts], axis=1),
+            )
+
+        node0 = [spline_rows(self._b0, "pos"), spline_rows(self._b0, "quat")]
+        if self.bendable:
+            node0.append(spline_rows(self._b0, "kappa"))
+        pi, pw = [], []
+        for j in range(M):
+            parts = node0 + [aux_rows(lay.index("v")[:, j])]
+            if lay.has_lambda:
+                parts.append(aux_rows(lay.index("lam")[:, j : j + 1]))
+            a, b = family(parts)
+            pi.append(a)
+            pw.append(b)
+        d_pair = pi[0].shape[1]
+        quad = [
+            spline_rows(self._q1, "pos"),
+            spline_rows(self._q0, "quat"),
+            spline_rows(self._q1, "quat"),
+        ]
+        if self.bendable:
+            quad.append(spline_rows(self._q1, "kappa"))
+        node = [
+            spline_rows(self._b0, "quat"),
+            spline_rows(self._b1, "pos"),
+            spline_rows(self._b1, "quat"),
+        ]
+        if self.time_variable:
+            node.append(aux_rows(lay.index("s")[:, None]))
+            if self.bendable:
+                node.append(spline_rows(self._b0, "kappa"))
+        return {
+            "pair": (
+                np.stack(pi, axis=1).reshape(N * M, d_pair, r),
+                np.stack(pw, axis=1).reshape(N * M, d_pair, r),
+            ),
+            "quad": family(quad),
+            "node": family(node),
+        }
+
+    def _local_states(self, x: Array, prm: dict[str, Any]) -> dict[str, Any]:
+        """The local coordinates of every term (the layout of :meth:`_local_coords`)
+        and the per-pair parameters, from ``x``."""
+        u = self.unpack(x)
+        nodes = self.node_states(u)
+        N, M = self.n_nodes, self.n_obs
+        node = [nodes["pos"], nodes["q"]]
+        if self.bendable:
+            node.append(nodes["kappa"][:, None])
+        pair = []
+        for j in range(M):
+            zc = node + [u["v"][:, j]]
+            if u["lam"] is not None:
+                zc.append(u["lam"][:, j, None])
+            pair.append(jnp.concatenate(zc, axis=1))
+        zq = [self._q1.evaluate(u["P"]), self._q0.evaluate(u["Q"]), self._q1.evaluate(u["Q"])]
+        if self.bendable:
+            zq.append(self._q1.evaluate(u["K"])[:, None])
+        zn = [nodes["q"], nodes["dpos"], nodes["dq"]]
+        if self.time_variable:
+            zn.append(u["s"][:, None])
+            if self.bendable:
+                zn.append(nodes["kappa"][:, None])
+        f64 = functools.partial(jnp.asarray, dtype=jnp.float64)
+        return {
+            "pair": pair,  # M arrays (N, d)
+            "quad": jnp.concatenate(zq, axis=1),
+            "node": jnp.concatenate(zn, axis=1),
+            "p_robot": f64(prm["p_robot"]),
+            "pair_args": (
+                f64(prm["active"]),
+                f64(prm["margin"]).reshape(N, M),
+                f64(prm["v_ref"]).reshape(N, M, 3),
+                f64(prm["lam_ref"]).reshape(N, M),
+            ),
+        }
+
+    def _pair_fn(self, j: int, prm: dict[str, Any]):
+        """Rows of pair ``(., j)`` as a function of its local coordinates ``z``."""
+        obs, opose = self.obstacle(j, jnp.asarray(prm["p_obs"])[j])
+        p_r = jnp.asarray(prm["p_robot"], dtype=jnp.float64)
+        nk = 8 if self.bendable else 7  # node coordinates before the auxiliaries
+
+        def rows(z, a, margin, vr, lr):
+            kappa = z[7] if self.bendable else jnp.zeros(())
+            lam = z[nk + 3] if self.layout.has_lambda else jnp.zeros(())
+            q = quat_normalize(z[3:7])
+            v = z[nk : nk + 3]
+            return self._pair_rows(z[:3], q, kappa, v, lam, a, margin, vr, lr, obs, opose, p_r)
+
+        return rows, nk
+
+    def _node_rows(self, z: Array) -> Array:
+        """Kinematic rows (2) and control bounds (8, with a free time scale) of one node,
+        from its local coordinates (q, p', q'[, s])."""
+        st = {"q": z[None, :4], "dpos": z[None, 4:7], "dq": z[None, 7:11]}
+        out = [self._kinematics(st)[0]]
+        if self.time_variable:
+            out.append(self._control_bounds(st, z[11:12])[0])
+        return jnp.concatenate(out)
+
     def _local_hessian(self) -> LocalHessian:
         r"""The Lagrangian as a sum of local terms (:class:`~lpjax.solvers.nlp.LocalHessian`).
 
@@ -774,111 +905,30 @@ class Transcription:
         * one per node: the kinematic rows, the control bounds and the time and
           curvature cost; ``z`` = (q, p', q'[, s][, kappa]).
         """
-        lay = self.layout
         N, M = self.n_nodes, self.n_obs
         k_in = self.n_col_ineq
-
-        def spline_rows(basis, block: str) -> tuple[np.ndarray, np.ndarray]:
-            ctrl, wts = basis.indices, basis.weights  # (K, r)
-            inner = (ctrl >= 1) & (ctrl <= self.n_ctrl - 2)
-            safe = np.clip(ctrl - 1, 0, lay.n_int - 1)
-            ix = lay.index(block).reshape(lay.n_int, -1)[safe]  # (K, r, c)
-            ix = np.where(inner[:, :, None], ix, -1).transpose(0, 2, 1)  # (K, c, r)
-            w = np.where(inner, wts, 0.0)[:, None, :]
-            return ix, np.broadcast_to(w, ix.shape)
-
-        r = self.degree + 1
-
-        def aux_rows(ix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            # ix (K, c): coefficient 1 on one variable per coordinate, padded to r
-            out = np.full(ix.shape + (r,), -1, dtype=np.int64)
-            out[..., 0] = ix
-            w = np.zeros(ix.shape + (r,))
-            w[..., 0] = 1.0
-            return out, w
-
-        def family(parts):
-            return (
-                np.concatenate([a for a, _ in parts], axis=1),
-                np.concatenate([b for _, b in parts], axis=1),
-            )
-
-        # pairs, ordered (node, obstacle)
-        node0 = [spline_rows(self._b0, "pos"), spline_rows(self._b0, "quat")]
-        if self.bendable:
-            node0.append(spline_rows(self._b0, "kappa"))
-        pi, pw = [], []
-        for j in range(M):
-            parts = node0 + [aux_rows(lay.index("v")[:, j])]
-            if lay.has_lambda:
-                parts.append(aux_rows(lay.index("lam")[:, j : j + 1]))
-            a, b = family(parts)
-            pi.append(a)
-            pw.append(b)
-        d_pair = pi[0].shape[1]
-        pair_i = np.stack(pi, axis=1).reshape(N * M, d_pair, r)
-        pair_w = np.stack(pw, axis=1).reshape(N * M, d_pair, r)
-        nk = 8 if self.bendable else 7  # node coordinates before the auxiliaries
-        # quadrature samples
-        quad = [
-            spline_rows(self._q1, "pos"),
-            spline_rows(self._q0, "quat"),
-            spline_rows(self._q1, "quat"),
-        ]
-        if self.bendable:
-            quad.append(spline_rows(self._q1, "kappa"))
-        quad_i, quad_w = family(quad)
-        # nodes
-        nodes_ = [
-            spline_rows(self._b0, "quat"),
-            spline_rows(self._b1, "pos"),
-            spline_rows(self._b1, "quat"),
-        ]
-        if self.time_variable:
-            nodes_.append(aux_rows(lay.index("s")[:, None]))
-            if self.bendable:
-                nodes_.append(spline_rows(self._b0, "kappa"))
-        node_i, node_w = family(nodes_)
+        coords = self._local_coords()
+        d_pair = coords["pair"][0].shape[1]
         wq = jnp.asarray(self.w_quad)
         wn = jnp.asarray(self.node_weights)
 
         def blocks(x, ye, yi, sigma, prm):
-            u = self.unpack(x)
-            nodes = self.node_states(u)
-            p_r = jnp.asarray(prm["p_robot"], dtype=jnp.float64)
-            act = jnp.asarray(prm["active"], dtype=jnp.float64)
+            st = self._local_states(x, prm)
+            act, margin, v_ref, lam_ref = st["pair_args"]
             ye_c = ye[2 * N :].reshape(N, M, 4)
             yi_c = yi[: N * M * k_in].reshape(N, M, k_in)
-            v_ref = jnp.asarray(prm["v_ref"], dtype=jnp.float64)
-            cols = [nodes["pos"], nodes["q"]]
-            if self.bendable:
-                cols.append(nodes["kappa"][:, None])
             out = []
             for j in range(M):
-                obs, opose = self.obstacle(j, jnp.asarray(prm["p_obs"])[j])
+                rows, nk = self._pair_fn(j, prm)
 
-                def lag(z, ye4, yik, a, margin, vr, obs=obs, opose=opose):
-                    kappa = z[7] if self.bendable else jnp.zeros(())
-                    lam = z[nk + 3] if lay.has_lambda else jnp.zeros(())
-                    v = z[nk : nk + 3]
-                    e, i = self._pair_residuals(
-                        z[:3], quat_normalize(z[3:7]), kappa, v, lam, margin, obs, opose, p_r
-                    )
-                    col = -a * (jnp.dot(ye4, e) + jnp.dot(yik, i))
-                    return col + sigma * self._proximal(v - vr, prm)
+                def lag(z, ye4, yik, a, mg, vr, lr, rows=rows, nk=nk):
+                    e, i = rows(z, a, mg, vr, lr)
+                    prox = sigma * self._proximal(z[nk : nk + 3] - vr, prm)
+                    return prox - jnp.dot(ye4, e) - jnp.dot(yik, i)
 
-                zc = cols + [u["v"][:, j]]
-                if lay.has_lambda:
-                    zc.append(u["lam"][:, j, None])
+                args = (act[:, j], margin[:, j], v_ref[:, j], lam_ref[:, j])
                 out.append(
-                    jax.vmap(_small_hessian(lag))(
-                        jnp.concatenate(zc, axis=1),
-                        ye_c[:, j],
-                        yi_c[:, j],
-                        act[:, j],
-                        prm["margin"][:, j],
-                        v_ref[:, j],
-                    )
+                    jax.vmap(_small_hessian(lag))(st["pair"][j], ye_c[:, j], yi_c[:, j], *args)
                 )
             h_pair = jnp.stack(out, axis=1).reshape(N * M, d_pair, d_pair)
 
@@ -887,36 +937,97 @@ class Transcription:
                 t = self._quad_terms(z[:3], z[3:7], z[7:11], dk, prm)
                 return sigma * w * sum(t.values())
 
-            zq = [self._q1.evaluate(u["P"]), self._q0.evaluate(u["Q"]), self._q1.evaluate(u["Q"])]
-            if self.bendable:
-                zq.append(self._q1.evaluate(u["K"])[:, None])
-            h_quad = jax.vmap(_small_hessian(quad_l))(jnp.concatenate(zq, axis=1), wq)
+            h_quad = jax.vmap(_small_hessian(quad_l))(st["quad"], wq)
+            m_node = 10 if self.time_variable else 2
+            y_node = jnp.concatenate(
+                [ye[: 2 * N].reshape(N, 2)]
+                + ([yi[N * M * k_in :].reshape(N, 8)] if self.time_variable else []),
+                axis=1,
+            )
 
-            ye_k = ye[: 2 * N].reshape(N, 2)
-            yi_b = yi[N * M * k_in :].reshape(N, 8) if self.time_variable else jnp.zeros((N, 8))
-
-            def node_l(z, yk, yb, a):
-                st = {"q": z[None, :4], "dpos": z[None, 4:7], "dq": z[None, 7:11]}
-                val = -jnp.dot(yk, self._kinematics(st)[0])
+            def node_l(z, y, a):
+                val = -jnp.dot(y, self._node_rows(z[:12]))
                 if self.time_variable:
-                    s_i = z[11]
-                    val = val - jnp.dot(yb, self._control_bounds(st, s_i[None])[0])
                     kap = z[12] if self.bendable else jnp.zeros(())
-                    val = val + sigma * a * sum(self._node_terms(kap, s_i, prm).values())
+                    val = val + sigma * a * sum(self._node_terms(kap, z[11], prm).values())
                 return val
 
-            zn = [nodes["q"], nodes["dpos"], nodes["dq"]]
-            if self.time_variable:
-                zn.append(u["s"][:, None])
-                if self.bendable:
-                    zn.append(nodes["kappa"][:, None])
-            h_node = jax.vmap(_small_hessian(node_l))(jnp.concatenate(zn, axis=1), ye_k, yi_b, wn)
+            assert y_node.shape == (N, m_node)
+            h_node = jax.vmap(_small_hessian(node_l))(st["node"], y_node, wn)
             return h_pair, h_quad, h_node
 
         return LocalHessian(
             blocks=blocks,
-            index=(pair_i, quad_i, node_i),
-            weight=(pair_w, quad_w, node_w),
+            index=tuple(coords[k][0] for k in ("pair", "quad", "node")),
+            weight=tuple(coords[k][1] for k in ("pair", "quad", "node")),
+        )
+
+    def _local_constraints(self) -> LocalConstraints:
+        """The constraint rows by (node, obstacle) pair and by node, each a function of
+        the local coordinates of :meth:`_local_coords` (the node family without the
+        curvature, which no row uses): Jacobians from small forward-mode blocks
+        (:class:`~lpjax.solvers.nlp.LocalConstraints`)."""
+        lay = self.layout
+        N, M = self.n_nodes, self.n_obs
+        k_in = self.n_col_ineq
+        m_eq = 2 * N + 4 * N * M
+        coords = self._local_coords()
+        pair_i, pair_w = coords["pair"]
+        d_pair = pair_i.shape[1]
+        d_node = 12 if self.time_variable else 11
+        node_i, node_w = (c[:, :d_node] for c in coords["node"])
+        pair_k = np.arange(N * M)
+        pair_rows = np.concatenate(
+            [
+                2 * N + 4 * pair_k[:, None] + np.arange(4)[None],
+                m_eq + k_in * pair_k[:, None] + np.arange(k_in)[None],
+            ],
+            axis=1,
+        )
+        node_k = np.arange(N)
+        node_rows = [2 * node_k[:, None] + np.arange(2)[None]]
+        if self.time_variable:
+            node_rows.append(m_eq + N * M * k_in + 8 * node_k[:, None] + np.arange(8)[None])
+        node_rows = np.concatenate(node_rows, axis=1)
+        # which local coordinates each row depends on (the rest are structural zeros)
+        pair_dep = np.ones((4 + k_in, d_pair), dtype=bool)
+        if lay.has_lambda:
+            pair_dep[4:, -1] = False  # the inequalities do not involve lambda
+        node_dep = np.ones((node_rows.shape[1], d_node), dtype=bool)
+        node_dep[:2, 7:] = False  # kinematics: q and p' only
+
+        def blocks(x, prm):
+            st = self._local_states(x, prm)
+            act, margin, v_ref, lam_ref = st["pair_args"]
+            vals, jacs = [], []
+            for j in range(M):
+                rows, _ = self._pair_fn(j, prm)
+
+                def flat(z, a, mg, vr, lr, rows=rows):
+                    e, i = rows(z, a, mg, vr, lr)
+                    c = jnp.concatenate([e, i])
+                    return c, c
+
+                args = (act[:, j], margin[:, j], v_ref[:, j], lam_ref[:, j])
+                jac, val = jax.vmap(jax.jacfwd(flat, has_aux=True))(st["pair"][j], *args)
+                vals.append(val)
+                jacs.append(jac)
+            v_pair = jnp.stack(vals, axis=1).reshape(N * M, -1)
+            j_pair = jnp.stack(jacs, axis=1).reshape(N * M, 4 + k_in, d_pair)
+
+            def node_flat(z):
+                c = self._node_rows(z)
+                return c, c
+
+            j_node, v_node = jax.vmap(jax.jacfwd(node_flat, has_aux=True))(st["node"][:, :d_node])
+            return (v_pair, j_pair), (v_node, j_node)
+
+        return LocalConstraints(
+            blocks=blocks,
+            index=(pair_i, node_i),
+            weight=(pair_w, node_w),
+            rows=(pair_rows, node_rows),
+            structure=(pair_dep, node_dep),
         )
 
     def _build_nlp(self) -> NLP:
@@ -933,6 +1044,7 @@ class Transcription:
             jac_sparsity_in=ji,
             hess_sparsity=self.hessian_pattern(),
             local_hessian=self._local_hessian(),
+            local_constraints=self._local_constraints(),
             name=f"{self.scenario.name}[N={self.n_nodes},n_c={self.n_ctrl},{self.form}]",
         )
 
