@@ -1,7 +1,9 @@
 """Generic NLP layer: problem container, sparse JAX derivatives, SQP (OSQP) and IPOPT.
 
 * :class:`NLP` / :func:`compile_nlp` / :class:`CompiledNLP` — problem definition and the
-  jit-compiled, sparsity-compressed derivative pipeline (:mod:`lpjax.solvers.nlp`).
+  jit-compiled, sparsity-compressed derivative pipeline (:mod:`lpjax.solvers.nlp`);
+  :class:`LocalConstraints` / :class:`LocalHessian` — the same from small dense blocks
+  for problems made of local terms.
 * :func:`solve` with :class:`SQPOptions` — the hand-written SQP method
   (:mod:`lpjax.solvers.sqp`).
 * :func:`solve_ipopt` with :class:`IpoptOptions` — the same NLP through CasADi/IPOPT
@@ -17,6 +19,8 @@ from .nlp import (
     NLP,
     CompiledNLP,
     KKTResiduals,
+    LocalConstraints,
+    LocalHessian,
     SolveResult,
     Status,
     compile_nlp,
@@ -30,6 +34,8 @@ __all__ = [
     "CompiledNLP",
     "IpoptOptions",
     "KKTResiduals",
+    "LocalConstraints",
+    "LocalHessian",
     "SQPOptions",
     "SolveResult",
     "Status",

@@ -35,6 +35,12 @@ The Lagrangian Hessian is computed exactly by forward-over-reverse products
 dense rows/columns (e.g. a free final time) get their own seed and their entries are
 recovered by symmetry, so they do not force every other column into its own group.
 
+Problems made of many small local terms (each a function of a few coordinates that
+are affine in ``x``, like a trajectory transcription's per-node constraints) can
+instead supply them as :class:`LocalConstraints` and :class:`LocalHessian`: dense
+blocks in the local coordinates, computed batched, scattered into the CSC data. Their
+cost does not depend on the number of colours, and the compiled programs are small.
+
 The patterns can be given (``jac_sparsity_eq``, ``jac_sparsity_in``,
 ``hess_sparsity``: boolean arrays or scipy sparse matrices) or detected. Detection is
 a **heuristic**: dense derivatives are evaluated at a few random points near a
