@@ -743,13 +743,11 @@ def _local_jacobian_plan(
 ) -> list[dict[str, np.ndarray]]:
     r"""Scatter plans of the local constraint blocks into the two CSC patterns.
 
-        Block ``k`` of a family, row ``rho``, coordinate ``a``, coefficient ``s``:
-        :math:`J_{	ext{row}(k,
-    ho),\, i_{k,a,s}} \mathrel{+}= w_{k,a,s}\,
-        (\partial c_
-    ho / \partial z_a)`, for the coordinates the row depends on
-        (``structure``). Checks that the rows cover ``[c_eq; c_in]`` exactly once and that
-        every entry lies in the patterns.
+    Block ``k`` of a family, row ``rho``, coordinate ``a``, coefficient ``s``:
+    :math:`J_{\text{row}(k,\rho),\, i_{k,a,s}} \mathrel{+}= w_{k,a,s}\,
+    (\partial c_\rho / \partial z_a)`, for the coordinates the row depends on
+    (``structure``). Checks that the rows cover ``[c_eq; c_in]`` exactly once and that
+    every entry lies in the patterns.
     """
     m_all = m_eq + pat_in.shape[0]
     all_rows = np.concatenate([np.asarray(r, dtype=np.int64).reshape(-1) for r in lc.rows])

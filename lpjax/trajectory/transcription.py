@@ -706,19 +706,11 @@ class Transcription:
         n = self.layout.n
         return self._pattern(eq_rows, n), self._pattern(in_rows, n)
 
-    def hessian_pattern(self, collision: bool = True) -> sp.csc_matrix:
-        """Structural pattern of the Lagrangian Hessian (CSC, bool, symmetric).
-
-        ``collision=False``: without the collision rows (the part of the Lagrangian
-        that :meth:`_local_hessian` leaves to the compressed Hessian).
-        """
+    def hessian_pattern(self) -> sp.csc_matrix:
+        """Structural pattern of the Lagrangian Hessian (CSC, bool, symmetric)."""
         lay = self.layout
         n = lay.n
         eq_rows, in_rows = self._row_deps()
-        if not collision:
-            N, M = self.n_nodes, self.n_obs
-            eq_rows = eq_rows[: 2 * N]
-            in_rows = in_rows[N * M * self.n_col_ineq :]
         groups = []
         seen = set()
         for d in eq_rows + in_rows:
