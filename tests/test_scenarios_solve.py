@@ -33,7 +33,10 @@ SCENARIOS = [
             "e6acefc) the p = 10 stage solves (a stall, then 17 iterations after "
             "re-centring) but p = 14 stalls at KKT error ~1.7e-3 and the merit fallback "
             "ends in a line-search failure: time_limit after 643 s of solving, dense "
-            "clearance 0.9996"
+            "clearance 0.9996. With the local-block derivatives (2026-12-15, 0d2e359) "
+            "iterations are ~3x cheaper, but p = 14 still stalls (KKT 3e-5..2e-4, merit "
+            "fallback: line-search failures): stalled after 569 iterations, 440 s of "
+            "solving, dense clearance 0.99985"
         ),
     ),
 ]
