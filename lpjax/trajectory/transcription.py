@@ -847,7 +847,6 @@ class Transcription:
             "pair": pair,  # M arrays (N, d)
             "quad": jnp.concatenate(zq, axis=1),
             "node": jnp.concatenate(zn, axis=1),
-            "p_robot": f64(prm["p_robot"]),
             "pair_args": (
                 f64(prm["active"]),
                 f64(prm["margin"]).reshape(N, M),
@@ -880,7 +879,7 @@ class Transcription:
             out.append(self._control_bounds(st, z[11:12])[0])
         return jnp.concatenate(out)
 
-    def _local_hessian(self) -> LocalHessian:
+    def _local_hessian(self, coords: dict[str, tuple[np.ndarray, np.ndarray]]) -> LocalHessian:
         r"""The Lagrangian as a sum of local terms (:class:`~lpjax.solvers.nlp.LocalHessian`).
 
         Every term depends on ``x`` only through a few B-spline values at one sample
@@ -899,7 +898,6 @@ class Transcription:
         """
         N, M = self.n_nodes, self.n_obs
         k_in = self.n_col_ineq
-        coords = self._local_coords()
         d_pair = coords["pair"][0].shape[1]
         wq = jnp.asarray(self.w_quad)
         wn = jnp.asarray(self.node_weights)
@@ -954,7 +952,9 @@ class Transcription:
             weight=tuple(coords[k][1] for k in ("pair", "quad", "node")),
         )
 
-    def _local_constraints(self) -> LocalConstraints:
+    def _local_constraints(
+        self, coords: dict[str, tuple[np.ndarray, np.ndarray]]
+    ) -> LocalConstraints:
         """The constraint rows by (node, obstacle) pair and by node, each a function of
         the local coordinates of :meth:`_local_coords` (the node family without the
         curvature, which no row uses): Jacobians from small forward-mode blocks
@@ -963,7 +963,6 @@ class Transcription:
         N, M = self.n_nodes, self.n_obs
         k_in = self.n_col_ineq
         m_eq = 2 * N + 4 * N * M
-        coords = self._local_coords()
         pair_i, pair_w = coords["pair"]
         d_pair = pair_i.shape[1]
         d_node = 12 if self.time_variable else 11
@@ -1025,6 +1024,7 @@ class Transcription:
     def _build_nlp(self) -> NLP:
         je, ji = self.jacobian_patterns()
         lb, ub = self.bounds()
+        coords = self._local_coords()  # shared by the local Hessian and Jacobians
         return NLP(
             f=self.objective,
             n=self.layout.n,
@@ -1035,8 +1035,8 @@ class Transcription:
             jac_sparsity_eq=je,
             jac_sparsity_in=ji,
             hess_sparsity=self.hessian_pattern(),
-            local_hessian=self._local_hessian(),
-            local_constraints=self._local_constraints(),
+            local_hessian=self._local_hessian(coords),
+            local_constraints=self._local_constraints(coords),
             name=f"{self.scenario.name}[N={self.n_nodes},n_c={self.n_ctrl},{self.form}]",
         )
 
