@@ -23,7 +23,7 @@ from lpjax.solvers import (
     solve,
     solve_ipopt,
 )
-from lpjax.solvers.sqp import _SQP, _BandedPD
+from lpjax.solvers.sqp import _SQP, _BandedPD, _sign_constrained_lstsq
 
 # ------------------------------------------------------------------ Hock-Schittkowski
 
@@ -718,3 +718,29 @@ def test_banded_pd_test_agrees_with_eigenvalues_and_superlu():
         E = sp.csc_matrix(([1.0, 1.0], ([fi, fj], [fj, fi])), shape=(n, n))
         assert chk(sp.csc_matrix(10.0 * n * sp.identity(n) + E)) is None
     assert min(verdicts.values()) >= 20, verdicts
+
+
+@pytest.mark.parametrize("refine_steps, exact", [(20, True), (0, False)])
+def test_least_squares_multipliers_are_exact_on_nearly_dependent_rows(refine_steps, exact):
+    """The multiplier estimate on a degenerate active set (two constraint gradients
+    almost parallel, as on a flat-on-flat contact) must reproduce the exact multipliers
+    of a gradient that lies in their span. The regularised solve alone is biased there
+    (what stalled curved-passage at a dual residual of 4.8e-5); the refined one is not.
+    The reference is numpy's dense least squares."""
+    rng = np.random.default_rng(3)
+    n, me, mi = 60, 20, 10
+    A = rng.normal(size=(n, me + mi)) * 30.0
+    A[:, me + 1] = A[:, me] + 1e-4 * rng.normal(size=n)  # nearly dependent pair
+    w_true = np.concatenate([rng.normal(size=me), rng.uniform(0.5, 2.0, size=mi)])
+    g = A @ w_true
+    nonneg = np.concatenate([np.zeros(me, bool), np.ones(mi, bool)])
+    w = _sign_constrained_lstsq(sp.csc_matrix(A), g, nonneg, refine_steps=refine_steps)
+    ref = np.linalg.lstsq(A, g, rcond=None)[0]
+    assert np.abs(A @ ref - g).max() < 1e-10  # g is in the span: exact multipliers exist
+    fit = np.abs(A @ w - g).max()
+    if exact:
+        assert fit < 1e-9, fit
+        assert np.abs(w - ref).max() < 1e-6 * np.abs(ref).max()
+        assert (w[nonneg] >= 0).all()
+    else:  # the unrefined estimate: the bias this test guards against is real
+        assert fit > 1e-7, fit

@@ -511,16 +511,32 @@ def _active_set_refine(
 
 
 def _sign_constrained_lstsq(
-    A: sp.csc_matrix, g: np.ndarray, nonneg: np.ndarray, max_drop: int = 5
+    A: sp.csc_matrix,
+    g: np.ndarray,
+    nonneg: np.ndarray,
+    max_drop: int = 5,
+    refine_steps: int = 20,
+    atol: float = 0.0,
 ) -> np.ndarray | None:
     r""":math:`\min_w \|A w - g\|_2` with :math:`w_j \ge 0` where ``nonneg`` (approximately).
 
-    Each pass solves the regularised augmented system
-    :math:`[I, A; A^\top, -\epsilon I][r; w] = [g; 0]` by sparse LU (exact least squares,
-    tiny Tikhonov term for dependent columns); columns whose sign-constrained
-    coefficient comes out negative are fixed at 0 and the system is re-solved, at most
-    ``max_drop`` times (an NNLS-style active-set loop; the remaining negatives are
-    clipped). Returns None if the factorisation fails.
+    Each pass factorises the regularised augmented system
+    :math:`K_\epsilon = [I, A; A^\top, -\epsilon I]` once (sparse LU; the tiny
+    Tikhonov term keeps it non-singular for dependent columns) and then refines
+    :math:`(r, w)` against the *unregularised* system :math:`[I, A; A^\top, 0]
+    [r; w] = [g; 0]` with that factor (a proximal-point iteration: each step
+    shrinks the error along a singular direction sigma of A by
+    :math:`\epsilon / (\sigma^2 + \epsilon)`), at most ``refine_steps`` times, until
+    the fit :math:`\|g - A w\|_\infty` is at most ``atol`` or falls by less than
+    half in a step (it has reached the least-squares residual). Without the refinement the estimate
+    is biased by :math:`O(\epsilon / \sigma^2)` along the nearly dependent columns of
+    degenerate contacts: on curved-passage that bias (1e-5 in the multipliers,
+    negative signs, then clipping) left a dual residual of 4.8e-5 at a point where
+    the exact least squares residual is 7e-12, and the SQP stalled there.
+    Columns whose sign-constrained coefficient comes out negative are fixed at 0 and
+    the system is re-solved, at most ``max_drop`` times (an NNLS-style active-set
+    loop; the remaining negatives are clipped). Returns None if the factorisation
+    fails.
     """
     import scipy.sparse.linalg as spla
 
@@ -535,11 +551,24 @@ def _sign_constrained_lstsq(
             [[sp.identity(n), Ak], [Ak.T, -1e-12 * scale * sp.identity(idx.size)]], format="csc"
         )
         try:
-            sol = spla.splu(K).solve(np.concatenate([g, np.zeros(idx.size)]))
+            lu = spla.splu(K)
         except RuntimeError:
             return None
+        sol = lu.solve(np.concatenate([g, np.zeros(idx.size)]))
         if not np.all(np.isfinite(sol)):
             return None
+        last = np.inf
+        for _ in range(refine_steps):
+            r, wk = sol[:n], sol[n:]
+            fit = g - Ak @ wk
+            err = float(np.max(np.abs(fit), initial=0.0))
+            if err <= atol or err > 0.5 * last:
+                break
+            last = err
+            step = lu.solve(np.concatenate([fit - r, -(Ak.T @ r)]))
+            if not np.all(np.isfinite(step)):
+                break
+            sol = sol + step
         w = np.zeros(k)
         w[idx] = sol[n:]
         bad = nonneg & (w < 0.0)
@@ -1666,7 +1695,7 @@ class _SQP:
         if A.shape[1] == 0:
             return ye, yi, z
         nonneg = np.concatenate([np.zeros(me, bool), np.ones(A.shape[1] - me, bool)])
-        w = _sign_constrained_lstsq(sp.csc_matrix(A), pt.g, nonneg)
+        w = _sign_constrained_lstsq(sp.csc_matrix(A), pt.g, nonneg, atol=0.1 * self.o.tol)
         if w is None:
             return None
         if not _finite(w) or float(np.max(np.abs(w), initial=0.0)) > cap:
