@@ -95,11 +95,17 @@ from . import _config  # noqa: F401  (x64)
 from ._pytree import build
 from .collision.clearance import clearance
 from .io import atomic_savez, atomic_write_json, json_safe
-from .reachability import Reachability, reachability
+from .reachability import Reachability, corridor_path, reachability
 from .scenarios.model import Scenario
 from .se3 import Pose
 from .solvers.nlp import CompiledNLP, SolveResult, Status, compile_nlp
-from .trajectory.initial import PenaltyOptions, closest_points, detour_candidates, penalty_phase
+from .trajectory.initial import (
+    PenaltyOptions,
+    closest_points,
+    corridor_candidate,
+    detour_candidates,
+    penalty_phase,
+)
 from .trajectory.transcription import SplineGuess, Transcription
 
 __all__ = [
@@ -519,7 +525,9 @@ class Planner:
         """Penalty phase + closest points: the NLP's starting point ``x0``.
 
         Args:
-            guess: a start (default: the straight line and the detour candidates).
+            guess: a start (default: the straight line and the detour candidates,
+                and when all of those still collide after the penalty phase, the
+                voxel-corridor start of :meth:`_corridor_fallback`).
             penalty: :class:`PenaltyOptions` (default from ``planner.penalty_steps``).
             deadline: ``time.perf_counter()`` value after which the penalty phase
                 stops early (``info["stopped_early"]``).
@@ -531,6 +539,8 @@ class Planner:
         cands = detour_candidates(tr, p0) if guess is None else [guess]
         if penalty.steps > 0:
             best, info = penalty_phase(tr, cands, p0, penalty, deadline=deadline)
+            if guess is None and info["min_margin"] < 1.0:
+                best, info = self._corridor_fallback(best, info, p0, penalty, deadline)
         else:
             best, info = cands[0], {"candidates": len(cands), "best": 0}
         self.compile_seconds += info.get("compile_seconds", 0.0)
@@ -545,6 +555,38 @@ class Planner:
         s0 = 1.1 * tr.required_time_scale(tr.sample(best, tr.tau)) + 1e-3
         x0 = tr.pack(best, V, L if tr.layout.has_lambda else None, s=s0)
         return x0, info
+
+    def _corridor_fallback(
+        self,
+        best: SplineGuess,
+        info: dict[str, Any],
+        p0: float,
+        penalty: PenaltyOptions,
+        deadline: float,
+    ) -> tuple[SplineGuess, dict[str, Any]]:
+        """When every detour candidate still collides after the penalty phase: a start
+        along a voxel path around the obstacles (:func:`lpjax.reachability.corridor_path`,
+        :func:`~lpjax.trajectory.initial.corridor_candidate`), relaxed the same way; it
+        replaces the winner if its smallest surface-sample margin is larger."""
+        path = corridor_path(self.scenario, p=p0)
+        if path is None:
+            info["corridor"] = "no voxel path"
+            return best, info
+        cand = corridor_candidate(self.transcription, path)
+        best2, info2 = penalty_phase(self.transcription, [cand], p0, penalty, deadline=deadline)
+        self.compile_seconds += info2.get("compile_seconds", 0.0)
+        if info2["min_margin"] <= info["min_margin"]:
+            info["corridor"] = f"voxel path relaxed to margin {info2['min_margin']:.4f}: not better"
+            return best, info
+        n = info["candidates"]
+        info2.update(
+            candidates=n + 1,
+            best=n,
+            objectives=[*info["objectives"], *info2["objectives"]],
+            corridor=f"voxel path ({path.shape[0]} voxels) relaxed to margin "
+            f"{info2['min_margin']:.4f}; the detours reached {info['min_margin']:.4f}",
+        )
+        return best2, info2
 
     def _node_clearance(self, x: np.ndarray, p: float) -> tuple[dict[str, Any], np.ndarray]:
         """Dense clearance along ``x``'s path, and per node the smallest value over the
@@ -1352,6 +1394,8 @@ def plan(
     ]
     if cuts:
         log(f"  shortcuts: {'; '.join(cuts)}")
+    if pinfo.get("corridor"):
+        log(f"  every detour candidate collided; corridor start: {pinfo['corridor']}")
     pl_.compile(x)
 
     history: list[dict[str, Any]] = []
@@ -1359,6 +1403,8 @@ def plan(
     notes = list(tr.notes)
     if cuts:
         notes.append(f"penalty phase: the path was shortcut between {'; '.join(cuts)}")
+    if pinfo.get("corridor"):
+        notes.append(f"initial guess: every detour candidate collided; {pinfo['corridor']}")
     if pinfo.get("stopped_early"):
         notes.append(
             f"penalty phase stopped after {pinfo['steps']} Adam steps: time limit of "

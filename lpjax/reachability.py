@@ -30,6 +30,11 @@ sound:
 When the components are the same the result says nothing about feasibility (the
 robot is larger than its ball, and may not turn in a corridor): ``reachable`` is
 then ``None``, never ``True``.
+
+The same kind of grid also gives the planner a *guess* (not a proof):
+:func:`corridor_path` searches the voxels outside the obstacles' own Lp models grown
+by the robot's smallest half-length for a path from start to goal, the start of
+last resort when every straight-line detour collides.
 """
 
 from __future__ import annotations
@@ -195,3 +200,128 @@ def reachability(
         f"from the start by {', '.join(enclosing) or 'the obstacles'}"
     )
     return Reachability(False, reason, enclosing=enclosing, **common)
+
+
+#: default largest number of voxels of the corridor search grid
+CORRIDOR_VOXELS = 400_000
+
+_NEIGHBOURS = np.array(
+    [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if i or j or k]
+)
+
+
+def _lp_level(local: np.ndarray, half: np.ndarray, p: float) -> np.ndarray:
+    """``||local / half||_p`` for points (k, 3), scaled by the largest entry (no overflow)."""
+    a = np.abs(local) / half
+    m = np.max(a, axis=-1)
+    safe = np.where(m > 0, m, 1.0)
+    return m * np.sum((a / safe[:, None]) ** p, axis=-1) ** (1.0 / p)
+
+
+def corridor_path(
+    scenario: Scenario,
+    p: float | None = None,
+    inflate: float | None = None,
+    max_voxels: int = CORRIDOR_VOXELS,
+) -> np.ndarray | None:
+    """A polyline of robot centres from start to goal around the obstacles, or None.
+
+    A breadth-first search (26-connected voxels) for the fewest-voxel path of a point
+    that keeps out of every obstacle body (its own Lp model at exponent ``p``) grown by
+    ``inflate`` (default: the robot's smallest half-length, so that the robot's
+    thickness passes; its length and orientation are ignored). It is a *guess*, not a
+    proof of anything: it gives the planner's penalty phase a start in the right
+    homotopy class where the straight line and its detours around single obstacles do
+    not (a U-turn around a pillar behind a divider). Obstacles of every kind count
+    (ellipsoids and spheres too), with the inflated body ``||x / (sigma + r)||_p < 1``.
+
+    The voxel path is then shortened by string pulling (each vertex joined straight to
+    the farthest later voxel whose segment, sampled at half a voxel, stays clear).
+
+    Returns:
+        (k, 3) points from the start to the goal position, at most half a voxel apart,
+        each outside every grown body; None when no path exists on the grid (or the
+        start or goal is inside a grown body).
+    """
+    if not (isinstance(max_voxels, int) and max_voxels >= 1000):
+        raise ValueError(f"max_voxels: expected an integer >= 1000, got {max_voxels!r}")
+    robot = scenario.build_robot(curvature=0.0, p=p)
+    r = float(np.min(np.asarray(robot.half_lengths))) if inflate is None else float(inflate)
+    if not (r >= 0.0 and math.isfinite(r)):
+        raise ValueError(f"inflate: expected a finite number >= 0, got {inflate!r}")
+    bodies = []
+    for shape, pose in scenario.build_obstacles(p):
+        half = np.asarray(shape.half_lengths, dtype=np.float64) + r
+        rot = np.asarray(pose.rotation_matrix(), dtype=np.float64)
+        bodies.append((np.asarray(pose.position, dtype=np.float64), rot, half, float(shape.p)))
+    start = np.asarray(scenario.start.build().position, dtype=np.float64)
+    goal = np.asarray(scenario.goal.build().position, dtype=np.float64)
+    lo_pts = [start, goal] + [c - np.abs(rot) @ h for c, rot, h, _ in bodies]
+    hi_pts = [start, goal] + [c + np.abs(rot) @ h for c, rot, h, _ in bodies]
+    lo, hi = np.min(np.stack(lo_pts), 0), np.max(np.stack(hi_pts), 0)
+    s = max(r / 3.0, 1e-3)
+    vol = float(np.prod(hi - lo + 4.0 * s))
+    if vol / s**3 > max_voxels:
+        s = (vol / max_voxels) ** (1.0 / 3.0)
+    lo = lo - 2.0 * s  # two free layers around everything: paths may go round
+    shape3 = tuple(int(math.ceil(e / s)) + 4 for e in hi - lo)
+    axes = [lo[i] + s * (np.arange(shape3[i]) + 0.5) for i in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    free = np.ones(pts.shape[0], dtype=bool)
+    for c, rot, h, po in bodies:
+        free &= _lp_level((pts - c) @ rot, h, po) >= 1.0
+    # one blocked layer outside the grid: the search stays inside
+    free = np.pad(free.reshape(shape3), 1, constant_values=False)
+    dims = free.shape
+    strides = np.array([dims[1] * dims[2], dims[2], 1])
+    offsets = _NEIGHBOURS @ strides
+
+    def cell(x: np.ndarray) -> int:
+        idx = np.clip(np.floor((x - lo) / s).astype(int), 0, np.array(shape3) - 1) + 1
+        return int(idx @ strides)
+
+    flat = free.reshape(-1)
+    i_s, i_g = cell(start), cell(goal)
+    if not (flat[i_s] and flat[i_g]):
+        return None
+    parent = np.full(flat.size, -1, dtype=np.int64)
+    parent[i_s] = i_s
+    front = np.array([i_s])
+    while front.size and parent[i_g] < 0:
+        nb = (front[:, None] + offsets[None, :]).reshape(-1)
+        src = np.repeat(front, offsets.size)
+        ok = flat[nb] & (parent[nb] < 0)
+        nb, src = nb[ok], src[ok]
+        nb, first = np.unique(nb, return_index=True)
+        parent[nb] = src[first]
+        front = nb
+    if parent[i_g] < 0:
+        return None
+    chain = [i_g]
+    while chain[-1] != i_s:
+        chain.append(int(parent[chain[-1]]))
+    idx = np.stack(np.unravel_index(np.array(chain[::-1]), dims), -1) - 1
+    cells = lo[None, :] + s * (idx + 0.5)
+    cells[0], cells[-1] = start, goal
+
+    def segment(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        k = max(2, int(math.ceil(2.0 * np.linalg.norm(b - a) / s)) + 1)
+        return a[None] + np.linspace(0.0, 1.0, k)[:, None] * (b - a)[None]
+
+    def clear(pts: np.ndarray) -> bool:
+        return all(
+            bool(np.all(_lp_level((pts - c) @ rot, h, po) >= 1.0)) for c, rot, h, po in bodies
+        )
+
+    # string pulling: from each vertex straight to the farthest cell in sight (the
+    # breadth-first path is fewest-voxel, not shortest: it zigzags between diagonals)
+    verts, i = [0], 0
+    last = cells.shape[0] - 1
+    while i < last:
+        j = last
+        while j > i + 1 and not clear(segment(cells[i], cells[j])[1:-1]):
+            j -= 1
+        verts.append(j)
+        i = j
+    parts = [segment(cells[a], cells[b])[:-1] for a, b in zip(verts[:-1], verts[1:], strict=True)]
+    return np.concatenate([*parts, goal[None]])

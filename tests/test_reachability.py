@@ -22,7 +22,7 @@ import lpjax  # noqa: F401  (x64)
 from lpjax.geometry import BentCuboid, Cuboid
 from lpjax.geometry.shapes import max_valid_curvature
 from lpjax.planner import plan
-from lpjax.reachability import reachability, robot_ball_radius
+from lpjax.reachability import corridor_path, reachability, robot_ball_radius
 from lpjax.scenarios import load_scenario
 from lpjax.scenarios.loader import builtin_names
 
@@ -120,3 +120,64 @@ def test_plan_on_the_enclosed_goal_stops_with_the_proof(enclosed_plan, tmp_path)
     r.save(tmp_path)
     d = json.loads((tmp_path / "result.json").read_text())
     assert d["status"] == "infeasible" and d["kkt_residual"] is None
+
+
+# ----------------------------------------------------------------------- corridor path
+def test_corridor_path_goes_round_the_divider_through_the_u():
+    """curved-passage: the only way from the start (above the divider) to the goal
+    (below it) is the U around the pillar. The path is checked against the geometry
+    kernel's level function of each obstacle grown by the robot's thickness (not the
+    search's own numpy formula), and for continuity on the grid."""
+    sc = load_scenario("curved-passage")
+    path = corridor_path(sc)
+    assert path is not None
+    start, goal = sc.start.build(), sc.goal.build()
+    np.testing.assert_array_equal(path[0], np.asarray(start.position))
+    np.testing.assert_array_equal(path[-1], np.asarray(goal.position))
+    r = float(np.min(np.asarray(sc.build_robot(curvature=0.0).half_lengths)))
+    for shape, pose in sc.build_obstacles():
+        grown = Cuboid(np.asarray(shape.half_lengths) + r, shape.p)
+        local = (path[1:-1] - np.asarray(pose.position)) @ np.asarray(pose.rotation_matrix())
+        assert np.all(np.asarray(grown.level(jnp.asarray(local))) >= 1.0 - 1e-9)
+    steps = np.linalg.norm(np.diff(path[1:-1], axis=0), axis=1)
+    assert steps.max() < 0.6 * r  # neighbouring voxels (edge r / 3, diagonal < 0.58 r)
+    # round the pillar (radius 2.6) on its far side, not round the divider's end
+    assert path[:, 0].max() > 2.6 + 0.9 * r
+    assert path[:, 0].min() > -20.0
+
+
+def test_corridor_path_is_none_for_a_sealed_goal_and_checks_its_arguments():
+    sc = load_scenario(ENCLOSED)
+    assert corridor_path(sc) is None
+    with pytest.raises(ValueError, match="inflate"):
+        corridor_path(sc, inflate=-1.0)
+    with pytest.raises(ValueError, match="max_voxels"):
+        corridor_path(sc, max_voxels=10)
+
+
+def test_corridor_candidate_follows_the_path_with_continuous_orientations():
+    from lpjax.planner import Planner
+    from lpjax.se3 import quat_rotate
+    from lpjax.trajectory.initial import corridor_candidate
+
+    sc = load_scenario("curved-passage")
+    tr = Planner(sc).transcription
+    path = corridor_path(sc)
+    g = corridor_candidate(tr, path)
+    n = tr.n_ctrl
+    assert g.position.shape == (n, 3) and g.quaternion.shape == (n, 4)
+    np.testing.assert_allclose(g.position[[0, -1]], [tr.p_start, tr.p_goal])
+    np.testing.assert_allclose(g.quaternion[[0, -1]], [tr.q_start, tr.q_goal])
+    np.testing.assert_allclose(np.linalg.norm(g.quaternion, axis=1), 1.0, atol=1e-12)
+    # no sign flips between neighbours (the spline of quaternions never passes near 0)
+    assert np.all(np.sum(g.quaternion[1:] * g.quaternion[:-1], axis=1) > 0.5)
+    # the robot's axis e0 along the path's tangent at the interior control points
+    e0 = np.asarray(quat_rotate(jnp.asarray(g.quaternion), jnp.asarray([1.0, 0.0, 0.0])))
+    t = np.gradient(g.position, axis=0)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    assert np.all(np.abs(np.sum(e0[1:-1] * t[1:-1], axis=1)) > 0.95)
+    # the control points lie on (near) the polyline: within a voxel after smoothing
+    d = np.min(np.linalg.norm(g.position[:, None] - path[None], axis=-1), axis=1)
+    assert d.max() < 0.5
+    with pytest.raises(ValueError, match="path"):
+        corridor_candidate(tr, path[:, :2])

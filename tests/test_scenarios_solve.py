@@ -6,6 +6,7 @@ distance between the *real* robot and every *real* obstacle (boxes, spheres,
 ellipsoids; a fine mesh of the bent box) is positive at every dense sample.
 """
 
+import numpy as np
 import pytest
 from test_planner import _real_distances
 
@@ -24,19 +25,16 @@ SCENARIOS = [
     pytest.param(
         "curved-passage",
         marks=_gap(
-            "the SQP's first stage (p = 10) converges only linearly (alternating SOC "
-            "steps and 1/16-backtracked QP steps: 356 iterations in 3 solves, KKT error "
-            "1.3e-3 when stopped); IPOPT on the same NLP solves every stage (170, 25, 104, "
-            "246 iterations) and misses the dense check by 4e-4, so the SQP's merit line "
-            "search, not the NLP, is at fault (2026-12-14; still failing with the warm "
-            "active-set QPs: the test ran 764 s). With the filter line search (2026-12-14, "
-            "e6acefc) the p = 10 stage solves (a stall, then 17 iterations after "
-            "re-centring) but p = 14 stalls at KKT error ~1.7e-3 and the merit fallback "
-            "ends in a line-search failure: time_limit after 643 s of solving, dense "
-            "clearance 0.9996. With the local-block derivatives (2026-12-15, 0d2e359) "
-            "iterations are ~3x cheaper, but p = 14 still stalls (KKT 3e-5..2e-4, merit "
-            "fallback: line-search failures): stalled after 569 iterations, 440 s of "
-            "solving, dense clearance 0.99985"
+            "before 2026-12-20 the SQP stalled at p = 10 or 14 (KKT error 4e-5: the "
+            "least-squares multipliers were biased on degenerate contacts; fixed in the "
+            "SQP) and, once that was fixed, the planner went round the divider's far end "
+            "(solved, cost 35.6, but bending at most 0.11: the scenario did not force the "
+            "bend). The divider now meets an end wall and the corridors are closed, so the U "
+            "is the only way; the detour starts all collide and the voxel-corridor start "
+            "(lpjax.reachability.corridor_path) relaxes to a safe path through the U; p = 10 "
+            "then solves (53 iterations) but p = 14 creeps: KKT error 4e-4 for 450+ "
+            "iterations, the dual residual on the time scales s_i of the nodes inside the U "
+            "(delta ~0.1-0.3 every iteration), 2026-12-20"
         ),
     ),
 ]
@@ -51,3 +49,6 @@ def test_scenario_is_planned_collision_free(name):
     dist, sagitta = _real_distances(r, step=2 if r.scenario.robot.bendable else 1)
     # a bent robot's mesh lies up to `sagitta` inside the real surface
     assert dist.min() > sagitta, (dist.min(), sagitta)
+    if name == "curved-passage":  # through the U round the pillar (radius 2.6), bent
+        assert r.trajectory.position[:, 0].max() > 2.6, r.trajectory.position[:, 0].max()
+        assert np.abs(r.trajectory.curvature).max() > 0.15

@@ -38,7 +38,15 @@ r"""Initial guesses for the planning NLP, without help from the user.
    3000 Adam iterations from 4 of 20 perturbed starts, against 19.4), and the NLP solvers
    started there crawl along the obstacle (SQP and IPOPT both ran into their iteration
    limits). A shortcut that jumps over the winding removes it.
-5. **Closest points and multipliers** (:func:`closest_points`) from
+5. **Corridor start** (a fallback, :meth:`lpjax.planner.Planner.initial_point`): when
+   every candidate above still collides after the penalty phase (a U-turn behind a
+   divider: the detours around single obstacles all run into walls), a polyline of
+   centres from a voxel search around the obstacles grown by the robot's thickness
+   (:func:`lpjax.reachability.corridor_path`) becomes a start
+   (:func:`corridor_candidate`: arc-length samples at the Greville abscissae, the
+   start orientation carried along the path's headings), is relaxed by the same
+   penalty phase and replaces the winner if its margin is larger.
+6. **Closest points and multipliers** (:func:`closest_points`) from
    :func:`lpjax.collision.clearance.clearance` at the nodes, so that the NLP starts
    with auxiliary variables consistent with the poses.
 """
@@ -73,6 +81,7 @@ BLOCK = 25
 __all__ = [
     "PenaltyOptions",
     "closest_points",
+    "corridor_candidate",
     "detour_candidates",
     "penalty_phase",
     "shortcut_pairs",
@@ -219,6 +228,71 @@ def detour_candidates(tr: Transcription, p: float, grid: int = 6) -> list[Spline
                 P[1:-1] += bump[1:-1, None] * (max(reach, 0.0) * d)[None]
                 cands.append(SplineGuess(P, line.quaternion.copy(), line.curvature.copy()))
     return cands
+
+
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of wxyz quaternions (numpy)."""
+    w1, v1, w2, v2 = a[0], a[1:], b[0], b[1:]
+    return np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+
+
+def _turn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation (wxyz) taking the unit vector ``a`` to ``b``."""
+    c = float(a @ b)
+    if c < -1.0 + 1e-12:  # opposite: half a turn about any perpendicular axis
+        axis = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+        return np.concatenate([[0.0], axis / np.linalg.norm(axis)])
+    q = np.concatenate([[1.0 + c], np.cross(a, b)])
+    return q / np.linalg.norm(q)
+
+
+def corridor_candidate(tr: Transcription, path: np.ndarray) -> SplineGuess:
+    """A start along a polyline of centres (:func:`lpjax.reachability.corridor_path`).
+
+    Positions: the polyline smoothed (moving average over 5 points) and sampled by arc
+    length at the Greville abscissae. Orientation: the start orientation carried along
+    the path by the smallest rotation between successive headings (a rotation-minimising
+    frame; the robot's axis e0 along the path, backwards if it starts facing away from
+    it), the goal's at the last control point. Curvature: linear from start to goal.
+    """
+    path = np.asarray(path, dtype=np.float64)
+    if path.ndim != 2 or path.shape[1] != 3 or path.shape[0] < 2:
+        raise ValueError(f"path: expected a (k >= 2, 3) polyline, got shape {path.shape}")
+    if path.shape[0] >= 5:
+        sm = path.copy()
+        inner = np.stack([path[i : path.shape[0] - 4 + i] for i in range(5)]).mean(0)
+        sm[2:-2] = inner
+        path = sm
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    g = tr.spline.greville()
+    at = g * arc[-1]
+    P = np.stack([np.interp(at, arc, path[:, k]) for k in range(3)], -1)
+    P[0], P[-1] = tr.p_start, tr.p_goal
+    n = P.shape[0]
+    heads = np.gradient(P, axis=0)
+    norms = np.linalg.norm(heads, axis=1)
+    Q = np.zeros((n, 4))
+    Q[0] = tr.q_start
+    e0 = np.asarray(quat_rotate(jnp.asarray(tr.q_start), jnp.asarray([1.0, 0.0, 0.0])))
+    sign = 1.0 if norms[0] == 0 or e0 @ heads[0] >= 0 else -1.0
+    prev = e0
+    for i in range(1, n):
+        if norms[i] > 1e-12:
+            h = sign * heads[i] / norms[i]
+            Q[i] = _qmul(_turn(prev, h), Q[i - 1])
+            prev = h
+        else:
+            Q[i] = Q[i - 1]
+        Q[i] /= np.linalg.norm(Q[i])
+    if Q[-2] @ tr.q_goal < 0:
+        # the path turns the robot onto -q_goal: the same orientation, but the
+        # transcription ends at q_goal itself (its sign picks the way the robot turns),
+        # so this heading history cannot be used: keep the straight line's orientations
+        Q = tr.straight_line().quaternion
+    Q[-1] = tr.q_goal
+    K = tr.k_start + g * (tr.k_goal - tr.k_start)
+    return SplineGuess(P, Q, K)
 
 
 def _spline_part(tr: Transcription, x: np.ndarray) -> np.ndarray:
