@@ -952,8 +952,9 @@ class Planner:
     ) -> dict[str, Any]:
         """:meth:`_clearance_at`; the first call of a configuration counts as compile
         time (it traces and compiles the clearance solver: tens of seconds; the run
-        itself is well under a second)."""
-        key = (self.transcription.bendable, iterations, self._clearance_size(np.size(tau)))
+        itself is well under a second). The iteration count is traced: the retry with
+        :data:`RETRY_ITERATIONS` runs the same program."""
+        key = (self.transcription.bendable, self._clearance_size(np.size(tau)))
         t0 = time.perf_counter()
         out = self._clearance_at(guess, tau, p, iterations)
         dt = time.perf_counter() - t0

@@ -469,3 +469,25 @@ def test_bad_input_raises_clear_errors():
         )
     with pytest.raises(ValueError, match="chunk_size"):
         clearance(robot, lpjax.Pose(np.zeros(3)), obstacle, lpjax.Pose(np.zeros(3)), chunk_size=0)
+
+
+def test_every_iteration_count_runs_one_compiled_program():
+    """``iterations`` is traced: the planner's retry with more Newton steps (and any
+    user's choice) reuses the program of the default count, and still changes the
+    result (fewer steps: a larger residual on a slow pair)."""
+    from lpjax.collision.clearance import _clearance_flat
+    from lpjax.geometry import Cuboid
+    from lpjax.se3 import Pose
+
+    rng = np.random.default_rng(5)
+    pos = rng.uniform(-3.0, 3.0, (16, 3))
+    robot, obstacle = Cuboid((2.0, 1.0, 1.0), 10.0), Cuboid((1.5, 1.0, 0.5), 8.0)
+    before = _clearance_flat._cache_size()
+    runs = {
+        it: lpjax.clearance(robot, Pose(pos), obstacle, Pose(np.zeros(3)), iterations=it)
+        for it in (1, 3, 40)
+    }
+    assert _clearance_flat._cache_size() - before <= 1
+    assert not np.array_equal(np.asarray(runs[1].value), np.asarray(runs[40].value))
+    assert np.all(np.asarray(runs[1].iterations) <= 1)
+    assert np.asarray(runs[40].converged).all()

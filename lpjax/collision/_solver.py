@@ -319,7 +319,10 @@ def _step(x, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent):
 
 
 def _newton(x, args, iters):
-    def body(carry, _):
+    """``iters`` Newton steps (a Python int or a traced integer: one program for every
+    count)."""
+
+    def body(_, carry):
         x, count = carry
         dx, rnorm, _ = _step(x, *args)
         big = jnp.maximum(jnp.max(jnp.abs(dx[:6])), 0.25 * jnp.abs(dx[7]))
@@ -329,9 +332,9 @@ def _newton(x, args, iters):
         x_new = x + scale * dx
         x_new = x_new.at[6].set(jnp.maximum(x_new[6], 0.1 * x[6]))
         x_new = jnp.where(jnp.all(jnp.isfinite(x_new)), x_new, x)
-        return (x_new, count + (rnorm > TOL).astype(jnp.int32)), None
+        return x_new, count + (rnorm > TOL).astype(jnp.int32)
 
-    (x, count), _ = jax.lax.scan(body, (x, jnp.zeros((), jnp.int32)), None, length=iters)
+    x, count = jax.lax.fori_loop(0, iters, body, (x, jnp.zeros((), jnp.int32)))
     _, rnorm, v = _step(x, *args)
     a0r, m0r = args[-2][0], args[-2][1]
     sr_, ar, _, _, _ = curve(x[:3], args[3], a0r, m0r)
@@ -386,7 +389,7 @@ def solve_pair(
     p_o: Array,
     *,
     bent: bool,
-    iters: int,
+    iters: int | Array,
     pieces: int,
     starts: int,
     grid: tuple[int, int, int] = (21, 5, 5),

@@ -278,15 +278,21 @@ def _primal(th, bent, iters, pieces, starts):
 
 
 @functools.cache
-def _pair_fn(bent: bool, iters: int, pieces: int, starts: int):
+def _pair_fn(bent: bool, pieces: int, starts: int):
+    """The per-pair clearance ``pair(th, iters)`` with its implicit-differentiation
+    rule. ``iters`` is a traced integer argument (so one compiled program serves every
+    iteration count); its tangent (float0) is ignored. It must be an argument, not a
+    closure: a custom_jvp function may not close over a traced value that a
+    differentiation transform then sees."""
+
     @jax.custom_jvp
-    def pair(th):
+    def pair(th, iters):
         out, _ = _primal(th, bent, iters, pieces, starts)
         return out
 
     @pair.defjvp
     def pair_jvp(primals, tangents):
-        (th,), (dth,) = primals, tangents
+        (th, iters), (dth, _) = primals, tangents
         out, (inside, use_centre) = _primal(th, bent, iters, pieces, starts)
         value, point, mult, conv, count = out
         # Every derivative below is a primal array (jax.grad / jax.jacrev) contracted
@@ -333,12 +339,16 @@ def _pair_fn(bent: bool, iters: int, pieces: int, starts: int):
     return pair
 
 
-@functools.partial(jax.jit, static_argnames=("bent", "iters", "pieces", "starts", "lanes"))
+@functools.partial(jax.jit, static_argnames=("bent", "pieces", "starts", "lanes"))
 def _clearance_flat(leaves, *, bent, iters, pieces, starts, lanes):
     """The pairs of ``leaves`` (lanes * m * tile of them, m >= 2): ``lanes`` independent
     loops (``vmap`` over lanes of ``lax.map`` over tiles). The lane axis is what a
     batch sharded across devices is partitioned along: each device runs its own loop."""
-    pair = _pair_fn(bent, iters, pieces, starts)
+    pair_fn = _pair_fn(bent, pieces, starts)
+
+    def pair(th):
+        return pair_fn(th, iters)
+
     tile = TILE["bent" if bent else "regular"]
     n = leaves[0].shape[0]
     m = n // (tile * lanes)
@@ -430,7 +440,8 @@ def clearance(
             :data:`DEFAULT_CHUNK_SIZE`), smaller ones to a power of two of tiles:
             this bounds the number of compiled shapes. It changes no result; memory
             is bounded by the tile (:data:`TILE`).
-        iterations: Newton iterations (default 10 regular, 20 bent).
+        iterations: Newton iterations (default 10 regular, 20 bent). A traced
+            count: every value runs the same compiled program.
         pieces: bent robots only: straight boxes used for seeding (default 8).
         starts: bent robots only: box-dual seeds solved per pair (default 10;
             8 grid seeds and 1 centre seed are added).
@@ -469,7 +480,7 @@ def clearance(
     value, point, mult, conv, count = _clearance_flat(
         tuple(_spread(flat, lanes)),
         bent=bent,
-        iters=int(iters),
+        iters=jnp.asarray(int(iters), dtype=jnp.int32),
         pieces=pieces if bent else 1,
         starts=starts if bent else 1,
         lanes=lanes,
