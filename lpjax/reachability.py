@@ -239,9 +239,11 @@ def corridor_path(
     the farthest later voxel whose segment, sampled at half a voxel, stays clear).
 
     Returns:
-        (k, 3) points from the start to the goal position, at most half a voxel apart,
-        each outside every grown body; None when no path exists on the grid (or the
-        start or goal is inside a grown body).
+        (k, 3) points from the start to the goal position, at most half a voxel apart:
+        samples of the segments found clear and, where no longer segment was clear,
+        the midpoint of the step between two neighbouring free voxels (which may graze
+        a grown body by a fraction of a voxel); None when no path exists on the grid
+        (or the start or goal is inside a grown body).
     """
     if not (isinstance(max_voxels, int) and max_voxels >= 1000):
         raise ValueError(f"max_voxels: expected an integer >= 1000, got {max_voxels!r}")
