@@ -347,7 +347,8 @@ def test_new_parameter_values_do_not_recompile(rigid):
 def test_switched_off_pairs_pin_their_auxiliaries(which, request):
     """active = 0 turns a pair's rows into v - v_ref = 0, lam - lam_ref = 0 and the
     constant inequality 1; the other pairs' rows and the kinematics are unchanged, and
-    the compiled sparse Jacobian is still exact (finite differences)."""
+    the compiled sparse Jacobian is still exact (finite differences). The pairs of the
+    two end nodes (fixed boundary poses) are pinned whatever ``active`` says."""
     tr, prm, cn = request.getfixturevalue(which)
     rng = np.random.default_rng(21)
     x = _random_x(tr, rng, scale=0.2)
@@ -357,7 +358,9 @@ def test_switched_off_pairs_pin_their_auxiliaries(which, request):
     lam_ref = np.asarray(u["lam"]) + 0.05
     active = np.ones((N, M))
     active[::2] = 0.0
-    off = active == 0
+    end = np.zeros((N, M), dtype=bool)
+    end[[0, -1]] = True
+    off = (active == 0) | end
     p = float(prm["p_robot"])
     on_prm = tr.default_params(p=p, v_ref=v_ref)
     off_prm = tr.default_params(p=p, v_ref=v_ref, active=active, lam_ref=lam_ref)
@@ -373,6 +376,10 @@ def test_switched_off_pairs_pin_their_auxiliaries(which, request):
     assert np.all(cin[off] == 1.0)
     np.testing.assert_allclose(cin[~off], cin_on[~off], atol=1e-15)
     assert np.max(np.abs(col[off] - col_on[off])) > 1e-3  # the switch really acts
+    # all pairs on: the end nodes are pinned all the same, the interior ones are not
+    np.testing.assert_allclose(col_on[end][:, :3], (np.asarray(u["v"]) - v_ref)[end], atol=1e-15)
+    assert np.all(cin_on[end] == 1.0)
+    assert np.max(np.abs(col_on[~end][:, :3] - (np.asarray(u["v"]) - v_ref)[~end])) > 1e-3
     for _ in range(3):
         _check_jacobians_fd(cn, x, off_prm, rng.standard_normal(x.size))
     with pytest.raises(ValueError, match="active"):

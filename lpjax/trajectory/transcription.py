@@ -267,6 +267,16 @@ class Transcription:
         )
         self.spline = BSpline.uniform(self.n_ctrl, self.degree)
         self.tau = np.linspace(0.0, 1.0, self.n_nodes) if nodes is None else t
+        # The end nodes carry the given boundary poses (and curvatures): their pairs
+        # are pinned like switched-off ones (see default_params). Their auxiliaries
+        # are determined by constants, so they are no decision of the NLP; at a
+        # flat contact (a face of a high-p body parallel to a wall) the tangential
+        # coordinates of v are fixed only by rows of slope ~1e-14, and the proximal
+        # term's pull towards the stage's starting closest point could be balanced
+        # only by multipliers ~1e10: the SQP stalled there (curved-passage, p = 14,
+        # dual residual 2.5e-4 on the first and last node's pairs, everything else
+        # converged). Their safety is the scenario's own; the dense check measures it.
+        self.end_mask = np.where((self.tau <= 0.0) | (self.tau >= 1.0), 0.0, 1.0)[:, None]
         h = np.diff(self.tau)
         self.node_weights = np.concatenate([h, [0.0]]) / 2 + np.concatenate([[0.0], h]) / 2
         self._b0 = self.spline.basis(self.tau, 0)
@@ -358,6 +368,10 @@ class Transcription:
         inequality rows the constant 1. The NLP's structure (and compilation) is the
         same; the caller is responsible for safety of inactive pairs (the planner
         switches off only pairs far from contact and checks them after every solve).
+        The pairs of the two end nodes (the given boundary poses) are always switched
+        off (``end_mask``): nothing in the NLP can change them, and their safety is
+        the scenario's (the planner's dense check includes the end nodes). Their
+        auxiliaries stay at ``v_ref`` (zeros without it).
         """
         rob = self.scenario.robot.shape
         pr = float(rob.p if p is None else min(p, rob.p))
@@ -498,7 +512,7 @@ class Transcription:
         qn = quat_normalize(nodes["q"])
         p_r = jnp.asarray(prm["p_robot"], dtype=jnp.float64)
         lam = u["lam"] if u["lam"] is not None else jnp.zeros((self.n_nodes, self.n_obs))
-        act = jnp.asarray(prm["active"], dtype=jnp.float64)
+        act = self._active(prm)
         v_ref = jnp.asarray(prm["v_ref"], dtype=jnp.float64)
         lam_ref = jnp.asarray(prm["lam_ref"], dtype=jnp.float64)
         eqs, ins = [], []
@@ -515,6 +529,11 @@ class Transcription:
             eqs.append(e)
             ins.append(i)
         return jnp.stack(eqs, axis=1), jnp.stack(ins, axis=1)
+
+    def _active(self, prm: dict[str, Any]) -> Array:
+        """The pairs' on/off switches (N, M): ``prm["active"]`` with the end nodes off."""
+        act = jnp.asarray(prm["active"], dtype=jnp.float64)
+        return act * jnp.asarray(self.end_mask, dtype=jnp.float64)
 
     def _pair_rows(self, pos, q, kappa, v, lam, a, margin, v_ref, lam_ref, obs, opose, p_r):
         """(eq (4,), ineq (k',)) of one pair, switched off when ``a = 0`` (see
@@ -848,7 +867,7 @@ class Transcription:
             "quad": jnp.concatenate(zq, axis=1),
             "node": jnp.concatenate(zn, axis=1),
             "pair_args": (
-                f64(prm["active"]),
+                self._active(prm),
                 f64(prm["margin"]).reshape(N, M),
                 f64(prm["v_ref"]).reshape(N, M, 3),
                 f64(prm["lam_ref"]).reshape(N, M),
