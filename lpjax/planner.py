@@ -158,17 +158,6 @@ MAX_RESOLVES = 3
 #: module docstring.
 STAGE_GLOBALIZATION = "filter"
 
-#: Largest augmentation weight of the SQP's Hessian convexification in the stage solves
-#: (:class:`lpjax.solvers.SQPOptions` ``augment_rho_max``; the SQP's own default is
-#: 1e3). A pair that is switched on but far from contact leaves the reduced Hessian a
-#: direction of tiny curvature (mostly the pair's multiplier lam: its rows' multipliers
-#: are ~1e-4); Finsler's lemma then needs a large rho, and with rho capped at 1e3 the
-#: delta shift of every iteration damped the step along that direction: on
-#: curved-passage (p = 10, after a woken divider pair; reduced Hessian eigenvalue 5e-5,
-#: delta ~2e-3) the solve crept at KKT error 1.9e-6 for 150 iterations. From the same
-#: start: 1e5 solved in 22 iterations (19 s), 1e7 in 15 (145 s: OSQP slows down).
-STAGE_AUGMENT_RHO_MAX = 1e5
-
 #: SQP iterations of one solve before the proximal term is re-centred (a solve that
 #: has not converged by then creeps: see :func:`plan`); ``planner.max_iterations``
 #: bounds the stage's iterations over all its solves.
@@ -758,7 +747,7 @@ class Planner:
             base = {"max_iter": max_iter, "tol": tol, "time_limit": tl, "verbose": verbose}
             opts = SQPOptions(
                 **base
-                | {"globalization": STAGE_GLOBALIZATION, "augment_rho_max": STAGE_AUGMENT_RHO_MAX}
+                | {"globalization": STAGE_GLOBALIZATION}
                 | self.sqp_options
                 | ({} if globalization is None else {"globalization": globalization})
             )
