@@ -34,7 +34,13 @@ SCENARIOS = [
             "(lpjax.reachability.corridor_path) relaxes to a safe path through the U; p = 10 "
             "then solves (53 iterations) but p = 14 creeps: KKT error 4e-4 for 450+ "
             "iterations, the dual residual on the time scales s_i of the nodes inside the U "
-            "(delta ~0.1-0.3 every iteration), 2026-12-20"
+            "(delta ~0.1-0.3 every iteration), 2026-12-20. 2026-12-21: a p = 14 stall on the "
+            "end nodes' pairs (fixed poses, flat contact: multipliers ~1e10 needed) is gone "
+            "with those pairs pinned (35 iterations from the same start); the p = 10 re-solve "
+            "after a far pair was switched on creeps at KKT 1.9e-6 (reduced curvature 5e-5 "
+            "along its lam, delta ~2e-3); an augmentation cap of 1e5 solved every stage at 60 "
+            "nodes, but the dense check's re-solve with 11 inserted nodes crept at 8e-3 and "
+            "OSQP slowed down, so it was not kept"
         ),
     ),
 ]
