@@ -644,10 +644,11 @@ class Planner:
         A pair (node i, obstacle j) is kept when some dense sample between nodes
         i - 1 and i + 1 has clearance below :data:`ACTIVE_CLEARANCE` (or its clearance
         solve did not converge); the others are switched off
-        (``Transcription.default_params(active=...)``: their auxiliaries are pinned).
-        Far pairs matter for safety only if the path moves a long way towards them,
-        which :meth:`wake_pairs` checks after every solve, and the dense check at the
-        end covers every pair anyway. Far pairs are not harmless in the NLP: where
+        (``Transcription.default_params(active=...)``: their auxiliaries are pinned);
+        the end nodes' pairs are always off (:meth:`_interior`). Far pairs matter for
+        safety only if the path moves a long way towards them, which :meth:`wake_pairs`
+        checks after every solve, and the dense check at the end covers every pair
+        anyway. Far pairs are not harmless in the NLP: where
         the closest point sits on a flat face centre of an Lp body (p > 2) the
         closest-point equations have a singular Jacobian in ``v`` and turn into
         spurious constraints on the robot's orientation, on which the SQP creeps.
@@ -663,13 +664,19 @@ class Planner:
         """
         before = self.active
         cl, near = self._node_clearance(x, p)
-        self.active = near < ACTIVE_CLEARANCE
+        self.active = (near < ACTIVE_CLEARANCE) & self._interior()
         if not fresh or before is None or before.shape != self.active.shape:
             return x
         if not self.transcription.bendable:
             return self.fresh_closest_points(x, p, cl)
         stale = self.active & ~before
         return self.fresh_closest_points(x, p, cl, pairs=stale) if stale.any() else x
+
+    def _interior(self) -> np.ndarray:
+        """(N, 1) bool: False at the end nodes, whose pairs the transcription pins
+        whatever ``active`` says (``Transcription.end_mask``; their poses are the given
+        boundary poses), so switching them on would only cost a re-solve."""
+        return self.transcription.end_mask > 0.0
 
     def wake_pairs(
         self, x: np.ndarray, p: float, start: np.ndarray | None = None
@@ -686,10 +693,10 @@ class Planner:
         :data:`ACTIVE_CLEARANCE`. The re-solve from ``start`` is warm-started with that
         solve's multipliers, not the collided ones.
         """
-        if self.active is None or np.all(self.active):
+        if self.active is None or np.all(self.active | ~self._interior()):
             return 0, x, False
         cl, near = self._node_clearance(x, p)
-        wake = ~self.active & (near < WAKE_CLEARANCE)
+        wake = ~self.active & (near < WAKE_CLEARANCE) & self._interior()
         if not wake.any():
             return 0, x, False
         self.active = self.active | wake

@@ -269,12 +269,16 @@ def test_far_collision_pairs_are_switched_off_and_woken_when_close(rigid):
     x2 = pl.prepare_stage(x, p, fresh=False)
     np.testing.assert_array_equal(x2, x)
     _, near = pl._node_clearance(x, p)
-    np.testing.assert_array_equal(pl.active, near < ACTIVE_CLEARANCE)
+    # the end nodes' pairs are pinned by the transcription: never switched on
+    inner = np.ones_like(near, dtype=bool)
+    inner[[0, -1]] = False
+    np.testing.assert_array_equal(pl._interior() & np.ones_like(inner), inner)
+    np.testing.assert_array_equal(pl.active, (near < ACTIVE_CLEARANCE) & inner)
     assert pl.active.any() and not pl.active.all()
     pl.active = np.zeros_like(pl.active)  # all off: the close ones must wake
     woke, xw, restart = pl.wake_pairs(x, p)
-    assert woke == int(np.sum(near < WAKE_CLEARANCE)) > 0 and not restart
-    np.testing.assert_array_equal(pl.active, near < WAKE_CLEARANCE)
+    assert woke == int(np.sum((near < WAKE_CLEARANCE) & inner)) > 0 and not restart
+    np.testing.assert_array_equal(pl.active, (near < WAKE_CLEARANCE) & inner)
     # only the woken pairs got fresh closest points
     vw, v0 = tr.unpack(xw)["v"], tr.unpack(x)["v"]
     np.testing.assert_array_equal(np.asarray(vw)[~pl.active], np.asarray(v0)[~pl.active])
@@ -289,7 +293,8 @@ def test_far_collision_pairs_are_switched_off_and_woken_when_close(rigid):
     inside[tr.layout.slices["pos"]] *= 0.2  # towards the obstacle's centre (origin)
     _, near_in = pl._node_clearance(inside, p)
     pl.active = np.zeros_like(pl.active)
-    woken = near_in < WAKE_CLEARANCE
+    assert np.all(near_in[[0, -1]] < WAKE_CLEARANCE)  # the end nodes come close too
+    woken = (near_in < WAKE_CLEARANCE) & inner
     assert np.min(near_in[woken]) < 1.0
     woke, xs, restart = pl.wake_pairs(inside, p, start=x)
     assert restart and woke == int(np.sum(woken))
