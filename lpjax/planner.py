@@ -648,10 +648,10 @@ class Planner:
         the end nodes' pairs are always off (:meth:`_interior`). Far pairs matter for
         safety only if the path moves a long way towards them, which :meth:`wake_pairs`
         checks after every solve, and the dense check at the end covers every pair
-        anyway. Far pairs are not harmless in the NLP: where
-        the closest point sits on a flat face centre of an Lp body (p > 2) the
-        closest-point equations have a singular Jacobian in ``v`` and turn into
-        spurious constraints on the robot's orientation, on which the SQP creeps.
+        anyway. Far pairs are not harmless in the NLP: where the closest point sits on
+        a flat face centre of an Lp body (p > 2) the closest-point equations have a
+        singular Jacobian in ``v`` and turn into spurious constraints on the robot's
+        orientation, on which the SQP creeps.
         With ``fresh`` closest points are re-solved at ``p``
         (:meth:`fresh_closest_points`): for a rigid robot every pair's (the tracked
         ones solve the previous p's equations; on narrow-slot the p = 14 stage then
@@ -693,10 +693,11 @@ class Planner:
         :data:`ACTIVE_CLEARANCE`. The re-solve from ``start`` is warm-started with that
         solve's multipliers, not the collided ones.
         """
-        if self.active is None or np.all(self.active | ~self._interior()):
+        inner = self._interior()
+        if self.active is None or np.all(self.active | ~inner):
             return 0, x, False
         cl, near = self._node_clearance(x, p)
-        wake = ~self.active & (near < WAKE_CLEARANCE) & self._interior()
+        wake = ~self.active & (near < WAKE_CLEARANCE) & inner
         if not wake.any():
             return 0, x, False
         self.active = self.active | wake

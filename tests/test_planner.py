@@ -272,7 +272,7 @@ def test_far_collision_pairs_are_switched_off_and_woken_when_close(rigid):
     # the end nodes' pairs are pinned by the transcription: never switched on
     inner = np.ones_like(near, dtype=bool)
     inner[[0, -1]] = False
-    np.testing.assert_array_equal(pl._interior() & np.ones_like(inner), inner)
+    np.testing.assert_array_equal(np.broadcast_to(pl._interior(), inner.shape), inner)
     np.testing.assert_array_equal(pl.active, (near < ACTIVE_CLEARANCE) & inner)
     assert pl.active.any() and not pl.active.all()
     pl.active = np.zeros_like(pl.active)  # all off: the close ones must wake
