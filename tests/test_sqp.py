@@ -166,6 +166,34 @@ def test_exact_hessian_converges_fast_on_hs71():
     assert err[-1] <= 10.0 * err[-2] ** 2  # quadratic end game, not a linear crawl
 
 
+def test_weak_reduced_curvature_gets_exact_steps_instead_of_a_shift_crawl():
+    """min 100 x0 x1 + 0.01 (x1 - 1)^2 + 0.01 x1^4 s.t. x0 = 0: the reduced Hessian
+    (along x1) is 0.02 + 0.12 x1^2 > 0, but H + rho J^T J is positive definite only for
+    rho > 1e4 / (0.02 + 0.12 x1^2) ~ 1e5, beyond the augmentation OSQP is given
+    (1e3). The shift the QP then needs (delta ~ 10) makes the iteration crawl
+    (rate ~0.998); the exact step (Finsler's test up to augment_rho_exact, the QP
+    solved on its working set) converges in a few iterations. The optimum: x0 = 0 and
+    the real root of 2 x1^3 + x1 - 1 = 0."""
+    nlp = NLP(
+        lambda x, p: 100.0 * x[0] * x[1] + 1e-2 * (x[1] - 1.0) ** 2 + 1e-2 * x[1] ** 4,
+        2,
+        c_eq=lambda x, p: jnp.stack([x[0]]),
+        name="weak_reduced_curvature",
+    )
+    root = np.roots([2.0, 0.0, 1.0, -1.0])
+    x1 = float(root[np.abs(root.imag) < 1e-12].real[0])
+    on = solve(nlp, np.zeros(2), options=SQPOptions(max_iter=60))
+    assert on.status is Status.SOLVED and on.iterations <= 10, (on.status, on.iterations)
+    assert on.info["exact"] >= 3
+    np.testing.assert_allclose(on.x, [0.0, x1], atol=1e-7)
+    err = [max(h["inf_pr"], h["inf_du"], h["compl"]) for h in on.history]
+    assert err[-1] <= 1e-3 * err[-3]  # faster than linear at the end
+    off = solve(nlp, np.zeros(2), options=SQPOptions(max_iter=60, augment_rho_exact=1e3))
+    assert off.status is not Status.SOLVED and off.info["exact"] == 0
+    with pytest.raises(ValueError, match="augment_rho_exact"):
+        SQPOptions(augment_rho_exact=float("nan"))
+
+
 @pytest.mark.parametrize("name", ["hs6", "hs7", "hs71"])
 def test_warm_active_set_replaces_osqp_near_the_solution(name):
     """With ``warm_active_set`` the QPs of the local phase are solved on the previous

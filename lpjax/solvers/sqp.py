@@ -32,13 +32,21 @@ least-squares multiplier (IPOPT-style, sign-constrained, zero if larger than 1e3
   IPOPT-style (start at ``delta_init`` or :math:`\delta_{last}/3`, multiply by 100 the
   first time and by 8 afterwards), so :math:`\delta` only covers the negative
   curvature left in the null space (what IPOPT's inertia correction achieves on its
-  KKT matrix). Positive definiteness is tested by a banded Cholesky factorisation
-  (LAPACK ``pbtrf``) after a reverse Cuthill-McKee order fixed for the pattern, dense
-  columns last through their Schur complement (:class:`_BandedPD`; a B-spline
-  transcription is a narrow band), else by the pivots of a sparse symmetric
-  :math:`LDL^\top` (SuperLU, symmetric mode, diagonal pivots). On top of that an
-  adaptive proximal term (``proximal``, Levenberg-Marquardt-like soft trust region)
-  grows after short steps and vanishes after full steps.
+  KKT matrix). Between (2) and (3), near feasibility: if the matrix over the previous
+  QP's working set is positive definite for some :math:`\rho` up to
+  ``augment_rho_exact`` (the reduced Hessian is positive definite, only too weakly for
+  an augmentation OSQP can take), the step is first sought as the exact solution of the
+  QP with :math:`H + \delta_t I` (:math:`\delta_t` from 1e-5 down to 1e-10 of
+  :math:`\max(1, \max|H_{ii}|)`) by the active-set iteration alone, without OSQP
+  (:meth:`_SQP.exact_qp`, ``"ex"`` in the table): a shift :math:`\delta` makes the
+  iteration converge only linearly, at about :math:`\delta/(\delta + \sigma)` for the
+  weakest reduced curvature :math:`\sigma`. Positive definiteness is tested by a banded
+  Cholesky factorisation (LAPACK ``pbtrf``) after a reverse Cuthill-McKee order fixed
+  for the pattern, dense columns last through their Schur complement
+  (:class:`_BandedPD`; a B-spline transcription is a narrow band), else by the pivots of
+  a sparse symmetric :math:`LDL^\top` (SuperLU, symmetric mode, diagonal pivots). On top
+  of that an adaptive proximal term (``proximal``, Levenberg-Marquardt-like soft trust
+  region) grows after short steps and vanishes after full steps.
   ``convexify="eigen"`` clips the eigenvalues of the dense matrix at
   ``eigen_floor``:math:`\cdot\max(1, \|H\|)` (small problems only).
 * ``"bfgs"``: damped BFGS (Powell), dense (small problems): with
@@ -205,6 +213,12 @@ class SQPOptions:
         augment_rho_max: largest augmentation weight, relative to
             ``rho_0 = max(1, max|diag H|)`` (rows of J-hat are normalised); when the
             augmented matrix is still indefinite there, delta*I is added to it [1e3].
+        augment_rho_exact: where ``augment_rho_max`` is not enough, the largest weight
+            (same scale) at which positive definiteness of the augmented matrix is
+            still tested; if it holds, the reduced Hessian is positive definite and,
+            near feasibility, the step is first sought as the exact active-set solution
+            of the QP with the unconvexified Hessian (no delta: local convergence stays
+            fast); OSQP never sees that matrix. At most ``augment_rho_max``: off [1e6].
         proximal: adaptive proximal term ``prox * I`` added to the convexified exact
             Hessian (Levenberg-Marquardt-like, a soft trust region in the null space of
             the active constraints): multiplied by 4 after a step with alpha < 0.1
@@ -287,6 +301,7 @@ class SQPOptions:
     convexify: str = "shift"
     augment: bool = True
     augment_rho_max: float = 1e3
+    augment_rho_exact: float = 1e6
     proximal: bool = True
     delta_init: float = 1e-4
     delta_min: float = 1e-20
@@ -350,6 +365,10 @@ class SQPOptions:
             )
         if not self.creep_delta >= 0:
             raise ValueError(f"creep_delta must be >= 0, got {self.creep_delta!r}")
+        for nm in ("augment_rho_max", "augment_rho_exact"):
+            v = getattr(self, nm)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{nm} must be a finite positive number, got {v!r}")
         if not 0 < self.backtrack < 1 or not 0 < self.armijo < 0.5:
             raise ValueError("need 0 < backtrack < 1 and 0 < armijo < 0.5")
         if (
@@ -686,6 +705,28 @@ class _QP:
         A = sp.csc_matrix((ax, self.a_ind, self.a_ptr), shape=(self.m, self.n))
         return P, A, np.maximum(l, -_OSQP_INF), np.minimum(u, _OSQP_INF)
 
+    def active_set_only(
+        self, pvals: np.ndarray, q: np.ndarray, avals: np.ndarray, l: np.ndarray, u: np.ndarray
+    ) -> _QPSol | None:
+        """The warm active-set iteration alone (no OSQP): a verified KKT point of the
+        QP, started from the previous QP's multipliers, or None. ``P`` need not be
+        convex: the caller vouches for the curvature (:meth:`_SQP.exact_qp`)."""
+        if self.y_last is None:
+            return None
+        px = np.ascontiguousarray(pvals[self.p_perm], dtype=np.float64)
+        ax = np.ascontiguousarray(avals[self.a_perm], dtype=np.float64)
+        P, A, lc, uc = self._full_data(px, ax, l, u)
+        ref = _active_set_refine(P, q, A, lc, uc, np.zeros(self.n), self.y_last)
+        cap = _WARM_MULTIPLIER_CAP * max(1.0, float(np.max(np.abs(q), initial=0.0)))
+        if ref is None or float(np.max(np.abs(ref[1]), initial=0.0)) > cap:
+            return None
+        return _QPSol(ref[0], ref[1], _OSQP_SOLVED, "solved (exact active set)", 0)
+
+    def accept(self, sol: _QPSol) -> None:
+        """Take an :meth:`active_set_only` solution: its multipliers warm the next QP."""
+        self.n_active_set += 1
+        self.y_last = sol.y.copy()
+
     def solve(
         self,
         pvals: np.ndarray,
@@ -809,6 +850,11 @@ _WARM_VIOLATION = 1e-2
 #: Largest multiplier (relative to max(1, |q|)) accepted from that solve: IPOPT's
 #: constr_mult_init_max; larger ones (a nearly inconsistent linearisation) go to OSQP.
 _WARM_MULTIPLIER_CAP = 1e3
+# the shift (relative to max(1, max|H_ii|)) of the exact step's Hessian (_SQP._exact_test):
+# starts at _EXACT_DELTA, falls tenfold after every exact step down to _EXACT_DELTA_MIN,
+# returns to _EXACT_DELTA when an exact step fails
+_EXACT_DELTA = 1e-5
+_EXACT_DELTA_MIN = 1e-10
 
 
 def _viol(ce: np.ndarray, ci: np.ndarray) -> float:
@@ -911,6 +957,12 @@ class _SQP:
         ]
         self.eqp = _QP(n + ns, me + mi + n + ns, [(self.h_r, self.h_c)], ea_blocks, settings)
         self.aug: dict[str, Any] | None = None
+        self.exact: dict[str, Any] | None = None  # see _exact_test / exact_qp
+        self.exact_delta = _EXACT_DELTA
+        self.exact_fails = 0  # consecutive failed exact attempts (test or QP)
+        self.exact_wait = 0  # iterations to skip before the next attempt
+        self.shift_run = 0  # consecutive accepted steps whose Hessian was shifted
+        self.last_exact = False  # the last accepted step was an exact one
         self.active_sig: Any = None
         self.rho_aug = 0.0
         self.delta_last = 0.0
@@ -930,6 +982,7 @@ class _SQP:
             "filter_fallback": 0,
             "polished": 0,
             "lp": 0,
+            "exact": 0,
             "qp_iter": 0,
             "f_evals": 0,
             "deriv_evals": 0,
@@ -987,6 +1040,7 @@ class _SQP:
         """
         n, o = self.n, self.o
         self.aug = None
+        self.exact = None
         if self.B is not None:
             Hb = self.B + extra_delta * np.eye(n) if extra_delta > 0 else self.B
             return Hb[self.h_r, self.h_c].copy(), 0.0, Hb
@@ -1025,9 +1079,12 @@ class _SQP:
                     if rho >= rho_max:
                         break
                     rho = min(10.0 * rho, rho_max)
-                # the reduced Hessian is indefinite (or extra regularisation is asked
-                # for): delta on top of the largest augmentation, so that delta only has
-                # to cover the negative curvature left in the null space of J-hat
+                if extra_delta <= 0.0 and self.exact_candidate(pt):
+                    self._exact_test(pt, Hs, rho_max, rho0 * o.augment_rho_exact, data)
+                # the reduced Hessian is indefinite or needs more than rho_max (or extra
+                # regularisation is asked for): delta on top of the largest augmentation,
+                # so that delta only has to cover the negative curvature left in the null
+                # space of J-hat
                 base = sp.csc_matrix(Hs + rho_max * M)
                 vals = vals + rho_max * mvals
                 self.aug = dict(info, rho=rho_max)
@@ -1050,6 +1107,72 @@ class _SQP:
         vals[self.h_diag] += delta
         return vals, delta, sp.csc_matrix(base + delta * eye)
 
+    def exact_candidate(self, pt: _Point) -> bool:
+        """Whether an exact step (:meth:`exact_qp`) may be tried at ``pt``: the warm
+        active set is on, a previous QP's multipliers exist and ``pt`` is nearly
+        feasible (the same rule as the warm active set's), the shift has persisted (the
+        last two steps were shifted) or the last step was exact, and no back-off is
+        pending (after ``k`` consecutive failures the next ``min(2^(k-1), 8)`` chances
+        are skipped). Each attempt costs a few positive-definiteness tests and possibly
+        active-set factorisations: on paper-rigid, attempts at every shifted iteration
+        cost 0.6 s of 3.9 s of SQP time (2026-12-21), and on paper-bendable exact steps
+        saved no iteration."""
+        o = self.o
+        if self.exact_wait > 0:
+            self.exact_wait -= 1
+            return False
+        return (
+            (self.shift_run >= 2 or self.last_exact)
+            and o.warm_active_set
+            and o.augment_rho_exact > o.augment_rho_max
+            and self.qp.y_last is not None
+            and float(np.max(np.abs(pt.ce), initial=0.0)) <= _WARM_VIOLATION
+            and float(np.max(-pt.ci, initial=0.0)) <= _WARM_VIOLATION
+        )
+
+    def _exact_test(
+        self, pt: _Point, Hs: Any, rho_from: float, rho_to: float, data: np.ndarray
+    ) -> None:
+        r"""Finsler's test beyond ``augment_rho_max``: sets ``self.exact`` when
+        :math:`H + \rho M` is positive definite for some :math:`\rho \le` ``rho_to``
+        (tenfold steps from ``rho_from``), i.e. the reduced Hessian on the null space
+        of :math:`\hat J` is positive definite although too weakly for an augmentation
+        OSQP could use. Here :math:`\hat J` holds the rows of the previous QP's working
+        set (its non-zero multipliers): the multiplier estimates can have dropped
+        weakly active rows (least squares, sign-constrained, after a shifted step).
+        Both matrices carry a small shift :math:`\delta_t` (``exact_delta`` times
+        ``h_scale``): directions of zero curvature that no working-set row fixes yet
+        (curved-passage: the time scales of straight stretches, whose cost weight
+        ``0.1 eps_kappa`` is small and linear, so the delta-shifted QP moves them by
+        ``g / delta`` a step towards their speed bounds, 2026-12-21) are then settled
+        by the QP itself, which takes them to their bounds. ``exact_delta`` starts at
+        ``_EXACT_DELTA`` = 1e-5 and falls tenfold after each exact step (to 1e-10), so
+        the convergence becomes superlinear once the working set holds those rows; a
+        fixed 1e-8 made the first active-set solves churn (full Newton steps of
+        ``g / delta`` along those directions), a fixed 1e-5 or 1e-4 converged only
+        linearly (rates ~0.5 and ~0.9 on curved-passage's p = 10 re-solve)."""
+        y = self.qp.y_last
+        assert y is not None
+        me, mi = self.me, self.mi
+        act_i = np.flatnonzero(y[me : me + mi] < 0.0)
+        yb = y[me + mi :]
+        lo_b = self.bidx[yb < 0.0]
+        up_b = self.bidx[yb > 0.0]
+        M, info = self._jhat_matrix(pt, act_i, lo_b, up_b)
+        dt = self.exact_delta * self.h_scale
+        H = sp.csc_matrix(Hs + dt * sp.identity(self.n, format="csc"))
+        rho = rho_from
+        while rho < rho_to:
+            rho = min(10.0 * rho, rho_to)
+            if self.is_pd(sp.csc_matrix(H + rho * M)):
+                self.exact = dict(info, rho=rho, vals=self._layout(data, dt), H=H, delta=dt)
+                return
+        self._exact_failed()
+
+    def _exact_failed(self) -> None:
+        self.exact_fails += 1
+        self.exact_wait = min(2 ** (self.exact_fails - 1), 8)
+
     def _augment_matrix(
         self, pt: _Point, Hs: Any, yi: np.ndarray, z: np.ndarray
     ) -> tuple[sp.csc_matrix, float, dict[str, Any]] | None:
@@ -1070,7 +1193,6 @@ class _SQP:
         Returns ``(M, rho_0, active-set info)`` with ``rho_0 = max(1, max|diag H|)``, or
         None.
         """
-        n = self.n
         act_i = np.flatnonzero(yi > 0.0)
         lo_b = np.flatnonzero(z > 0.0)
         up_b = np.flatnonzero(z < 0.0)
@@ -1082,7 +1204,18 @@ class _SQP:
             act_i = np.intersect1d(act_i, prev[0])
             lo_b = np.intersect1d(lo_b, prev[1])
             up_b = np.intersect1d(up_b, prev[2])
-        bvec = np.zeros(n)
+        M, info = self._jhat_matrix(pt, act_i, lo_b, up_b)
+        if not float(np.max(M.diagonal(), initial=0.0)) > 0:
+            return None
+        rho0 = max(1.0, float(np.max(np.abs(Hs.diagonal()))))
+        return M, rho0, info
+
+    def _jhat_matrix(
+        self, pt: _Point, act_i: np.ndarray, lo_b: np.ndarray, up_b: np.ndarray
+    ) -> tuple[sp.csc_matrix, dict[str, Any]]:
+        r""":math:`M = \hat J^\top W \hat J` over the equality rows, the inequality rows
+        ``act_i`` and the bounds ``lo_b``, ``up_b``, and the row data (``info``)."""
+        bvec = np.zeros(self.n)
         bvec[lo_b] = 1.0
         bvec[up_b] = 1.0
         M = sp.diags(bvec, format="csc")
@@ -1095,12 +1228,8 @@ class _SQP:
         if act_i.size:
             Ja = pt.Ji[act_i]
             M = M + Ja.T @ sp.diags(w_i) @ Ja
-        M = sp.csc_matrix(M)
-        if not float(np.max(M.diagonal(), initial=0.0)) > 0:
-            return None
-        rho0 = max(1.0, float(np.max(np.abs(Hs.diagonal()))))
         info = {"act_i": act_i, "lo_b": lo_b, "up_b": up_b, "w_e": w_e, "w_i": w_i}
-        return M, rho0, info
+        return sp.csc_matrix(M), info
 
     @staticmethod
     def _row_weights(J: sp.csc_matrix) -> np.ndarray:
@@ -1307,6 +1436,86 @@ class _SQP:
         if sol.x_pol is not None and sol.y_pol is not None and _finite(sol.x_pol, sol.y_pol):
             s_p = step(sol.x_pol, sol.y_pol, "pol")
         return s_u, s_p, sol
+
+    def exact_qp(
+        self,
+        pt: _Point,
+        pvals: np.ndarray,
+        Hd: Any,
+        ce: np.ndarray | None = None,
+        ci: np.ndarray | None = None,
+        adapt: bool = True,
+    ) -> _Step | None:
+        r"""The QP with the Hessian shifted only by :math:`\delta_t`, solved by the
+        active-set iteration alone (:meth:`_QP.active_set_only`), when
+        :meth:`_exact_test` found :math:`H + \delta_t I + \rho M` positive definite;
+        None when it does not verify. With ``adapt`` (not for second-order
+        corrections) the outcome moves ``exact_delta``.
+
+        A verified KKT point ``d`` of that QP at which every row of :math:`\hat J`
+        (equalities, predicted active inequalities and bounds) holds with equality is
+        also a KKT point of the QP with :math:`H + \rho M` and the augmentation's linear
+        term (that term's gradient :math:`\rho \hat J^\top W (\hat J d + \hat c)`
+        vanishes there), which is convex: ``d`` is its unique minimiser, the SQP step
+        that the augmentation would give if OSQP could take that :math:`\rho`. Without
+        it, the iteration would add :math:`\delta I` and converge only linearly (rate
+        about :math:`\delta / (\delta + \sigma)`, :math:`\sigma` the weakest reduced
+        curvature): curved-passage's p = 10 re-solve crept at KKT error ~2e-6 for 150
+        iterations with delta ~3e-3 (2026-12-21). ``pvals`` (the QP layout of
+        :math:`H`, plus the proximal term if any) and ``Hd`` come from the caller.
+        """
+        ex = self.exact
+        if ex is None:
+            return None
+        me, mi = self.me, self.mi
+        ce = pt.ce if ce is None else ce
+        ci = pt.ci if ci is None else ci
+        x, b = pt.x, self.bidx
+        avals = np.concatenate([pt.je, pt.ji, np.ones(self.nb)])
+        lo = np.concatenate([-ce, -ci, self.lb[b] - x[b]])
+        hi = np.concatenate([-ce, np.full(mi, np.inf), self.ub[b] - x[b]])
+        sol = self.qp.active_set_only(pvals, pt.g, avals, lo, hi)
+        d = None if sol is None else sol.x
+        if d is None or float(np.max(np.abs(d), initial=0.0)) > max(
+            1.0, float(np.max(np.abs(x), initial=0.0))
+        ):  # no verified solution, or a long step along weak curvature: not a Newton step
+            if adapt:
+                self.exact_delta = _EXACT_DELTA
+                self._exact_failed()
+            return None
+        # every row of J-hat active at d (the equality rows are, by the verification)
+        act_i, lo_b, up_b = ex["act_i"], ex["lo_b"], ex["up_b"]
+        r = np.concatenate(
+            [
+                ci[act_i] + pt.Ji[act_i] @ d if act_i.size else np.zeros(0),
+                d[lo_b] - (self.lb[lo_b] - x[lo_b]),
+                d[up_b] - (self.ub[up_b] - x[up_b]),
+            ]
+        )
+        scale = 1.0 + float(np.max(np.abs(np.concatenate([ce, ci])), initial=0.0))
+        if float(np.max(np.abs(r), initial=0.0)) > 1e-9 * scale:
+            if adapt:
+                self.exact_delta = _EXACT_DELTA
+                self._exact_failed()
+            return None
+        self.qp.accept(sol)
+        if adapt:
+            self.counts["exact"] += 1
+            self.exact_fails = 0
+            self.exact_delta = max(_EXACT_DELTA_MIN, 0.1 * self.exact_delta)
+        y = sol.y
+        z = np.zeros(self.n)
+        z[b] = -y[me + mi :]
+        return _Step(
+            d,
+            -y[:me],
+            -y[me : me + mi],
+            self._clean_z(z),
+            self._lin_viol(pt, d, ce, ci),
+            "ex",
+            float(d @ (Hd @ d)),
+            sol,
+        )
 
     def _elastic_data(self, pt: _Point, rho: float, trust: float | None) -> tuple[Any, ...]:
         n, me, mi, ns = self.n, self.me, self.mi, self.ns
@@ -1544,14 +1753,18 @@ class _SQP:
         constants ``c(x + d) - J d``; the corrected point is taken when
         ``accept(f, c_eq, c_in)`` (the caller's merit or filter test) is True."""
         d = xt - pt.x
-        try:
-            s_u, s_p, _ = self.solve_qp(pt, pvals, Hd, eps, cet - pt.Je @ d, cit - pt.Ji @ d)
-        except _Failure as e:
-            if e.status is Status.TIME_LIMIT:
-                raise
-            return None
+        if st.kind == "ex":  # pvals is the unconvexified H: never for OSQP
+            cand = self.exact_qp(pt, pvals, Hd, cet - pt.Je @ d, cit - pt.Ji @ d, adapt=False)
+            s_p = None
+        else:
+            try:
+                s_u, s_p, _ = self.solve_qp(pt, pvals, Hd, eps, cet - pt.Je @ d, cit - pt.Ji @ d)
+            except _Failure as e:
+                if e.status is Status.TIME_LIMIT:
+                    raise
+                return None
+            cand = s_p if s_p is not None else s_u
         self.counts["soc"] += 1
-        cand = s_p if s_p is not None else s_u
         if cand is None:
             return None
         xs = np.clip(pt.x + cand.d, self.lb, self.ub)
@@ -1946,6 +2159,7 @@ def solve(
     extra_delta = 0.0
     tight_qp = False
     retries = 0
+    exact_ok = True  # False for a retry after an exact step failed its line search
     last: dict[str, Any] = {"step": None, "alpha": None, "qp": "-", "delta": None}
     progress: list[tuple[float, float]] = []  # (best KKT error, f) after each iteration
     shifts: list[float] = []  # the inertia correction delta of each iteration (0: none)
@@ -2030,7 +2244,20 @@ def solve(
                 Hd = Hd + S.prox * (sp.identity(n, format="csc") if sp.issparse(Hd) else np.eye(n))
                 delta = delta + S.prox
             eps = o.qp_eps_min if tight_qp else S.qp_eps(kkt)
-            s_u, s_p, _ = S.solve_qp(pt, pvals, Hd, eps)
+            s_u = s_p = None
+            if S.exact is not None and exact_ok:  # the shift is avoidable: exact step
+                ev, He = S.exact["vals"], S.exact["H"]
+                if S.prox > 0.0:
+                    ev = ev.copy()
+                    ev[S.h_diag] += S.prox
+                    He = He + S.prox * sp.identity(n, format="csc")
+                s_e = S.exact_qp(pt, ev, He)
+                if s_e is not None and not S.huge_multipliers(pt, s_e):
+                    # (pvals, Hd are then never handed to OSQP: see _soc)
+                    s_u, pvals, Hd, delta, it_shift = s_e, ev, He, S.prox, 0.0
+                    S.aug = None
+            if s_u is None:
+                s_u, s_p, _ = S.solve_qp(pt, pvals, Hd, eps)
             if s_u is not None and S.huge_multipliers(pt, s_p if s_p is not None else s_u):
                 s_u = s_p = None  # nearly inconsistent linearisation (SNOPT's rule)
             if s_u is None:  # primal infeasible linearisation -> elastic mode
@@ -2102,6 +2329,9 @@ def solve(
                 # retries without moving: exact QP, then (temporarily) more regularisation
                 if retries < 4:
                     retries += 1
+                    if s_u is not None and s_u.kind == "ex":
+                        exact_ok = False  # the shifted QP's step next (same Hessian)
+                        continue
                     if not tight_qp:
                         tight_qp = True
                     elif S.B is not None:
@@ -2148,10 +2378,13 @@ def solve(
             pt = new
             S.remember(pt)
             shifts.append(it_shift)
+            S.shift_run = S.shift_run + 1 if it_shift > 0 else 0
+            S.last_exact = s_u is not None and s_u.kind == "ex"
             k += 1
             extra_delta = 0.0
             tight_qp = False
             retries = 0
+            exact_ok = True
         except _Failure as e:
             if e.retry and retries < e.retry_limit and S.remaining() > 0:
                 retries += 1
