@@ -90,6 +90,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from . import _config  # noqa: F401  (x64)
 from ._pytree import build
@@ -660,7 +662,8 @@ class Planner:
         stale), the others keep the ones the NLP tracked (on paper-bendable the
         clearance solver's points cost 63 + 38 iterations at p = 13.5, the tracked
         ones 12: for the non-convex bent body the global minimiser is not always the
-        stationary point the NLP followed).
+        stationary point the NLP followed), moved onto the new exponent's equations by
+        :meth:`project_auxiliaries`.
         """
         before = self.active
         cl, near = self._node_clearance(x, p)
@@ -670,7 +673,71 @@ class Planner:
         if not self.transcription.bendable:
             return self.fresh_closest_points(x, p, cl)
         stale = self.active & ~before
-        return self.fresh_closest_points(x, p, cl, pairs=stale) if stale.any() else x
+        x = self.fresh_closest_points(x, p, cl, pairs=stale) if stale.any() else x
+        return self.project_auxiliaries(x, p)
+
+    def project_auxiliaries(self, x: np.ndarray, p: float, max_iter: int = 10) -> np.ndarray:
+        r"""``x`` with the auxiliaries :math:`(v, \lambda)` moved, path fixed, onto the
+        closest-point equations at exponent ``p`` along the branch they follow.
+
+        The tracked closest points of a bendable robot (:meth:`prepare_stage`) solve
+        the previous exponent's equations: on curved-passage the p = 14 stage started
+        with residuals up to 0.87 and the SQP went into elastic mode and away
+        (2026-12-21). Per pair the multiplier form has 4 equations in its 4 unknowns
+        (pinned pairs: ``v = v_ref``, ``lambda = lambda_ref``), so this is Newton's
+        method on the collision rows of ``c_eq`` in those columns (a block-diagonal
+        sparse system, one compiled Jacobian a step), with a backtracking step per
+        pair (halved while that pair's residual grows, at most 5 times; a pair whose
+        residual still grows keeps its values), until every pair's residual is
+        below 1e-12 or ``max_iter`` steps. Measured there: 10 steps, 0.24 s, all pairs
+        but one below 1e-10, and the stage then solved in 39 iterations. The paper's
+        projection form (4 equations in 3 unknowns) is returned unchanged.
+        """
+        tr = self.transcription
+        if tr.form != "multiplier" or not tr.layout.has_lambda:
+            return x
+        cn = self.compile(x)
+        n_nodes, n_obs = tr.n_nodes, tr.n_obs
+        npair = n_nodes * n_obs
+        rows = np.arange(cn.m_eq - 4 * npair, cn.m_eq)  # (N, M, 4) after the kinematics
+        cols = np.concatenate([tr.layout.index("v").ravel(), tr.layout.index("lam").ravel()])
+        colpair = np.concatenate([np.arange(3 * npair) // 3, np.arange(npair)])
+        prm = self.stage_params(x, p)
+        x = np.array(x, dtype=np.float64, copy=True)
+
+        def pair_res(xx: np.ndarray) -> np.ndarray:
+            _, ce, _ = cn.eval_fc(xx, prm)
+            r = np.abs(ce[rows]).reshape(npair, 4).max(axis=1)
+            return np.where(np.isfinite(r), r, np.inf)
+
+        res = pair_res(x)
+        for _ in range(max_iter):
+            if not np.max(res, initial=0.0) > 1e-12:
+                break
+            _, _, ce, _, je, _ = cn.eval_derivs(x, prm)
+            J = CompiledNLP.with_data(cn.jac_eq_pattern, je)
+            A = sp.csc_matrix(J[rows][:, cols])
+            try:
+                step = spla.spsolve(A, -ce[rows])
+            except RuntimeError:  # singular block
+                break
+            if not np.all(np.isfinite(step)):
+                break
+            t = np.ones(npair)
+            for _ in range(6):
+                xt = x.copy()
+                xt[cols] = np.clip(x[cols] + t[colpair] * step, cn.lb[cols], cn.ub[cols])
+                rt = pair_res(xt)
+                worse = rt > res
+                if not worse.any():
+                    break
+                t[worse] *= 0.5
+            t[rt > res] = 0.0
+            if not t.any():
+                break
+            x[cols] = np.clip(x[cols] + t[colpair] * step, cn.lb[cols], cn.ub[cols])
+            res = np.where(t > 0, rt, res)
+        return x
 
     def _interior(self) -> np.ndarray:
         """(N, 1) bool: False at the end nodes, whose pairs the transcription pins

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from lpjax.geometry.shapes import BentCuboid
-from lpjax.planner import PlanResult, continuation_schedule, plan
+from lpjax.planner import Planner, PlanResult, continuation_schedule, plan
 from lpjax.scenarios import load_scenario
 from lpjax.se3 import quat_to_matrix
 from lpjax.trajectory.initial import PenaltyOptions
@@ -475,6 +475,35 @@ def test_wall_clock_limit_is_honoured():
     # ... and the NLP stage that followed stopped at once
     assert len(r.stages) == 1 and r.stages[0]["status"] == "time_limit"
     assert sum(s["seconds"] for s in r.stages) < limit
+
+
+def test_auxiliaries_are_projected_onto_the_next_exponent_along_their_branch():
+    """Planner.project_auxiliaries moves (v, lambda) onto the next exponent's
+    closest-point equations with the path fixed. Oracle: for the convex rigid robot the
+    closest point is unique, so the projected points must be the clearance solver's
+    (lpjax.clearance, global, a separate code path) at the new exponent."""
+    pl = Planner(load_scenario("paper-rigid"))
+    x0, _ = pl.initial_point()
+    p0, p1 = pl.schedule[0], pl.schedule[1]
+    pl.prepare_stage(x0, p0, fresh=False)  # chooses the active pairs
+    tr, cn = pl.transcription, pl.compile(x0)
+    npair = tr.n_nodes * tr.n_obs
+    act = np.broadcast_to(pl.active & pl._interior(), (tr.n_nodes, tr.n_obs))
+    assert act.any()
+
+    def residual(x):
+        _, ce, _ = cn.eval_fc(x, pl.stage_params(x, p1))
+        return np.abs(ce[cn.m_eq - 4 * npair :]).reshape(tr.n_nodes, tr.n_obs, 4).max(-1)
+
+    assert residual(x0)[act].max() > 1e-3  # the exponent's change matters
+    x1 = pl.project_auxiliaries(x0, p1)
+    assert residual(x1)[act].max() <= 1e-10
+    aux = np.concatenate([tr.layout.index("v").ravel(), tr.layout.index("lam").ravel()])
+    path = np.setdiff1d(np.arange(x0.size), aux)
+    np.testing.assert_array_equal(x1[path], x0[path])
+    fresh = tr.unpack(pl.fresh_closest_points(x0, p1))
+    got = tr.unpack(x1)
+    np.testing.assert_allclose(np.asarray(got["v"])[act], np.asarray(fresh["v"])[act], atol=1e-6)
 
 
 def test_clearance_memo_serves_only_identical_requests(monkeypatch):

@@ -40,7 +40,11 @@ SCENARIOS = [
             "after a far pair was switched on creeps at KKT 1.9e-6 (reduced curvature 5e-5 "
             "along its lam, delta ~2e-3); an augmentation cap of 1e5 solved every stage at 60 "
             "nodes, but the dense check's re-solve with 11 inserted nodes crept at 8e-3 and "
-            "OSQP slowed down, so it was not kept"
+            "OSQP slowed down, so it was not kept. Later on 2026-12-21 that creep went with the "
+            "SQP's exact steps (12 iterations) and the p = 14 stage with the projection of the "
+            "tracked closest points (39-46 iterations), so every stage solves; the dense check "
+            "then finds 0.9816 between nodes and the re-solve with 13 inserted nodes starts "
+            "1.4-1.7 infeasible at ~45 s an iteration"
         ),
     ),
 ]
