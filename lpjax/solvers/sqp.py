@@ -1380,6 +1380,19 @@ class _SQP:
         ci = pt.ci if ci is None else ci
         return _viol(ce + pt.Je @ d, ci + pt.Ji @ d)
 
+    def _qp_data(
+        self, pt: _Point, ce: np.ndarray | None, ci: np.ndarray | None
+    ) -> tuple[np.ndarray, ...]:
+        """(c_eq, c_in, A values, l, u) of the normal QP at ``pt``; rows [eq; in; bounds],
+        with the constants ``ce``, ``ci`` (default: the point's)."""
+        ce = pt.ce if ce is None else ce
+        ci = pt.ci if ci is None else ci
+        x, b = pt.x, self.bidx
+        avals = np.concatenate([pt.je, pt.ji, np.ones(self.nb)])
+        lo = np.concatenate([-ce, -ci, self.lb[b] - x[b]])
+        hi = np.concatenate([-ce, np.full(self.mi, np.inf), self.ub[b] - x[b]])
+        return ce, ci, avals, lo, hi
+
     def solve_qp(
         self,
         pt: _Point,
@@ -1392,12 +1405,8 @@ class _SQP:
     ) -> tuple[_Step | None, _Step | None, _QPSol]:
         """Normal QP. Returns (unpolished step, polished step or None, raw solution)."""
         me, mi = self.me, self.mi
-        ce = pt.ce if ce is None else ce
-        ci = pt.ci if ci is None else ci
-        x, b = pt.x, self.bidx
-        avals = np.concatenate([pt.je, pt.ji, np.ones(self.nb)])
-        lo = np.concatenate([-ce, -ci, self.lb[b] - x[b]])
-        hi = np.concatenate([-ce, np.full(mi, np.inf), self.ub[b] - x[b]])
+        ce, ci, avals, lo, hi = self._qp_data(pt, ce, ci)
+        b = self.bidx
         pol = self.o.polish if polish is None else polish
         q = pt.g + self.aug_q(pt, ce, ci)
         # the warm active set only near feasibility (the local phase, where the active
@@ -1468,12 +1477,8 @@ class _SQP:
         if ex is None:
             return None
         me, mi = self.me, self.mi
-        ce = pt.ce if ce is None else ce
-        ci = pt.ci if ci is None else ci
+        ce, ci, avals, lo, hi = self._qp_data(pt, ce, ci)
         x, b = pt.x, self.bidx
-        avals = np.concatenate([pt.je, pt.ji, np.ones(self.nb)])
-        lo = np.concatenate([-ce, -ci, self.lb[b] - x[b]])
-        hi = np.concatenate([-ce, np.full(mi, np.inf), self.ub[b] - x[b]])
         sol = self.qp.active_set_only(pvals, pt.g, avals, lo, hi)
         d = None if sol is None else sol.x
         if d is None or float(np.max(np.abs(d), initial=0.0)) > max(
