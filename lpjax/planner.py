@@ -83,6 +83,7 @@ import hashlib
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -717,10 +718,12 @@ class Planner:
             _, _, ce, _, je, _ = cn.eval_derivs(x, prm)
             J = CompiledNLP.with_data(cn.jac_eq_pattern, je)
             A = sp.csc_matrix(J[rows][:, cols])
-            try:
-                step = spla.spsolve(A, -ce[rows])
-            except RuntimeError:  # singular block
-                break
+            with warnings.catch_warnings():  # a singular block: NaNs, handled below
+                warnings.simplefilter("ignore", spla.MatrixRankWarning)
+                try:
+                    step = spla.spsolve(A, -ce[rows])
+                except RuntimeError:
+                    break
             if not np.all(np.isfinite(step)):
                 break
             t = np.ones(npair)
