@@ -137,7 +137,7 @@ def test_stage_falls_back_to_the_merit_line_search_when_the_filter_fails(monkeyp
     the l1 merit line search, and the note says so. A time limit is not retried."""
     from types import SimpleNamespace
 
-    from lpjax.planner import STAGE_GLOBALIZATION, Planner
+    from lpjax.planner import STAGE_GLOBALIZATION
     from lpjax.solvers import Status
 
     assert STAGE_GLOBALIZATION == "filter"
@@ -183,7 +183,7 @@ def test_a_creeping_filter_stage_falls_back_at_once(monkeypatch):
     re-centred first (up to MAX_RESOLVES times), as before."""
     from types import SimpleNamespace
 
-    from lpjax.planner import MAX_RESOLVES, Planner
+    from lpjax.planner import MAX_RESOLVES
     from lpjax.solvers import Status
 
     pl = Planner(load_scenario("paper-rigid"))

@@ -1165,7 +1165,7 @@ class _SQP:
         while rho < rho_to:
             rho = min(10.0 * rho, rho_to)
             if self.is_pd(sp.csc_matrix(H + rho * M)):
-                self.exact = dict(info, rho=rho, vals=self._layout(data, dt), H=H, delta=dt)
+                self.exact = dict(info, vals=self._layout(data, dt), H=H)
                 return
         self._exact_failed()
 
@@ -1404,9 +1404,7 @@ class _SQP:
         polish: bool | None = None,
     ) -> tuple[_Step | None, _Step | None, _QPSol]:
         """Normal QP. Returns (unpolished step, polished step or None, raw solution)."""
-        me, mi = self.me, self.mi
         ce, ci, avals, lo, hi = self._qp_data(pt, ce, ci)
-        b = self.bidx
         pol = self.o.polish if polish is None else polish
         q = pt.g + self.aug_q(pt, ce, ci)
         # the warm active set only near feasibility (the local phase, where the active
@@ -1425,26 +1423,38 @@ class _SQP:
             return None, None, sol
         self._check_qp(sol, "QP")
 
-        def step(dx: np.ndarray, y: np.ndarray, kind: str) -> _Step:
-            z = np.zeros(self.n)
-            z[b] = -y[me + mi :]
-            z = self._clean_z(z)
-            return _Step(
-                dx,
-                -y[:me],
-                -y[me : me + mi],
-                z,
-                self._lin_viol(pt, dx, ce, ci),
-                kind,
-                float(dx @ (Hd @ dx)),
-                sol,
-            )
-
-        s_u = step(sol.x, sol.y, "qp")
+        s_u = self._step(pt, sol, sol.x, sol.y, "qp", Hd, ce, ci)
         s_p = None
         if sol.x_pol is not None and sol.y_pol is not None and _finite(sol.x_pol, sol.y_pol):
-            s_p = step(sol.x_pol, sol.y_pol, "pol")
+            s_p = self._step(pt, sol, sol.x_pol, sol.y_pol, "pol", Hd, ce, ci)
         return s_u, s_p, sol
+
+    def _step(
+        self,
+        pt: _Point,
+        sol: _QPSol,
+        dx: np.ndarray,
+        y: np.ndarray,
+        kind: str,
+        Hd: Any,
+        ce: np.ndarray,
+        ci: np.ndarray,
+    ) -> _Step:
+        """A normal QP's step from its solution ``(dx, y)`` (OSQP signs, rows [eq; in;
+        bounds]): multipliers in the NLP's convention, linearised violation, d^T H d."""
+        me, mi = self.me, self.mi
+        z = np.zeros(self.n)
+        z[self.bidx] = -y[me + mi :]
+        return _Step(
+            dx,
+            -y[:me],
+            -y[me : me + mi],
+            self._clean_z(z),
+            self._lin_viol(pt, dx, ce, ci),
+            kind,
+            float(dx @ (Hd @ dx)),
+            sol,
+        )
 
     def exact_qp(
         self,
@@ -1476,51 +1486,40 @@ class _SQP:
         ex = self.exact
         if ex is None:
             return None
-        me, mi = self.me, self.mi
         ce, ci, avals, lo, hi = self._qp_data(pt, ce, ci)
-        x, b = pt.x, self.bidx
+        x = pt.x
         sol = self.qp.active_set_only(pvals, pt.g, avals, lo, hi)
-        d = None if sol is None else sol.x
-        if d is None or float(np.max(np.abs(d), initial=0.0)) > max(
+        # a verified solution that is no long step along weak curvature (not a Newton
+        # step), with every row of J-hat active at d (the equality rows are, by the
+        # verification)
+        ok = sol is not None and float(np.max(np.abs(sol.x), initial=0.0)) <= max(
             1.0, float(np.max(np.abs(x), initial=0.0))
-        ):  # no verified solution, or a long step along weak curvature: not a Newton step
-            if adapt:
-                self.exact_delta = _EXACT_DELTA
-                self._exact_failed()
-            return None
-        # every row of J-hat active at d (the equality rows are, by the verification)
-        act_i, lo_b, up_b = ex["act_i"], ex["lo_b"], ex["up_b"]
-        r = np.concatenate(
-            [
-                ci[act_i] + pt.Ji[act_i] @ d if act_i.size else np.zeros(0),
-                d[lo_b] - (self.lb[lo_b] - x[lo_b]),
-                d[up_b] - (self.ub[up_b] - x[up_b]),
-            ]
         )
-        scale = 1.0 + float(np.max(np.abs(np.concatenate([ce, ci])), initial=0.0))
-        if float(np.max(np.abs(r), initial=0.0)) > 1e-9 * scale:
+        if ok:
+            assert sol is not None
+            d = sol.x
+            act_i, lo_b, up_b = ex["act_i"], ex["lo_b"], ex["up_b"]
+            r = np.concatenate(
+                [
+                    ci[act_i] + pt.Ji[act_i] @ d if act_i.size else np.zeros(0),
+                    d[lo_b] - (self.lb[lo_b] - x[lo_b]),
+                    d[up_b] - (self.ub[up_b] - x[up_b]),
+                ]
+            )
+            scale = 1.0 + float(np.max(np.abs(np.concatenate([ce, ci])), initial=0.0))
+            ok = float(np.max(np.abs(r), initial=0.0)) <= 1e-9 * scale
+        if not ok:
             if adapt:
                 self.exact_delta = _EXACT_DELTA
                 self._exact_failed()
             return None
+        assert sol is not None
         self.qp.accept(sol)
         if adapt:
             self.counts["exact"] += 1
             self.exact_fails = 0
             self.exact_delta = max(_EXACT_DELTA_MIN, 0.1 * self.exact_delta)
-        y = sol.y
-        z = np.zeros(self.n)
-        z[b] = -y[me + mi :]
-        return _Step(
-            d,
-            -y[:me],
-            -y[me : me + mi],
-            self._clean_z(z),
-            self._lin_viol(pt, d, ce, ci),
-            "ex",
-            float(d @ (Hd @ d)),
-            sol,
-        )
+        return self._step(pt, sol, sol.x, sol.y, "ex", Hd, ce, ci)
 
     def _elastic_data(self, pt: _Point, rho: float, trust: float | None) -> tuple[Any, ...]:
         n, me, mi, ns = self.n, self.me, self.mi, self.ns
