@@ -98,7 +98,7 @@ def bend_jacobian(u: Array, kappa: Array) -> Array:
     return _rows([-r * c, -s, zero], [-r * s, c, zero], [zero, zero, one])
 
 
-def _polar(v: Array, kappa: Array) -> tuple[Array, Array, Array]:
+def _polar_xy(x: Array, y: Array, kappa: Array) -> tuple[Array, Array, Array]:
     """a = 1 + kappa y, b = -kappa x and R_T = sqrt(a^2 + b^2), overflow-free.
 
     R_T is evaluated as m sqrt((a/m)^2 + (b/m)^2) with m = max(|a|, |b|) held
@@ -108,7 +108,6 @@ def _polar(v: Array, kappa: Array) -> tuple[Array, Array, Array]:
     is guarded (R_T floored at sqrt(tiny), zero derivative) so that values and
     derivatives stay finite if an iterate lands there.
     """
-    x, y = v[..., 0], v[..., 1]
     a = 1.0 + kappa * y
     b = -kappa * x
     tiny = jnp.finfo(jnp.float64).tiny
@@ -147,9 +146,18 @@ def unbend(v: Array, kappa: Array) -> Array:
     kappa != 0 necessarily); the direct form cannot overflow for huge |v|.
     """
     v = jnp.asarray(v, jnp.float64)
+    big_x, big_y = unbend_xy(v[..., 0], v[..., 1], kappa)
+    return jnp.stack([big_x, big_y, v[..., 2]], axis=-1)
+
+
+def unbend_xy(x: Array, y: Array, kappa: Array) -> tuple[Array, Array]:
+    """(X, Y) of :func:`unbend` from the coordinate arrays x, y (structure of arrays:
+    any broadcasting shapes, no (..., 3) axis), with the same branches; u_z = z."""
+    x = jnp.asarray(x, jnp.float64)
+    y = jnp.asarray(y, jnp.float64)
     kappa = jnp.asarray(kappa, jnp.float64)
     bent_enough = jnp.all(jnp.abs(kappa) >= _KAPPA_SERIES)
-    return jax.lax.cond(bent_enough, _unbend_atan2, _unbend_series, v, kappa)
+    return jax.lax.cond(bent_enough, _unbend_atan2, _unbend_series, x, y, kappa)
 
 
 def _angle_atan2(a, b, r, kappa):
@@ -175,16 +183,13 @@ def _radial(x, y, a, r, kappa):
     return jnp.where(far, y_far, y_near)
 
 
-def _unbend_atan2(v: Array, kappa: Array) -> Array:
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    a, b, r = _polar(v, kappa)
-    big_x = _angle_atan2(a, b, r, kappa)
-    return jnp.stack([big_x, _radial(x, y, a, r, kappa), z], axis=-1)
+def _unbend_atan2(x: Array, y: Array, kappa: Array) -> tuple[Array, Array]:
+    a, b, r = _polar_xy(x, y, kappa)
+    return _angle_atan2(a, b, r, kappa), _radial(x, y, a, r, kappa)
 
 
-def _unbend_series(v: Array, kappa: Array) -> Array:
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    a, b, r = _polar(v, kappa)
+def _unbend_series(x: Array, y: Array, kappa: Array) -> tuple[Array, Array]:
+    a, b, r = _polar_xy(x, y, kappa)
     # series branch: a > 0 and |b| < a / 2 (so |t| < 1/2); double-where guards give
     # each branch harmless inputs where it is not taken (finite values and derivatives)
     series = (a > 0) & (2.0 * jnp.abs(b) < a)
@@ -196,15 +201,19 @@ def _unbend_series(v: Array, kappa: Array) -> Array:
     x_polar = _angle_atan2(
         jnp.where(series, 1.0, a), jnp.where(series, 0.0, b), jnp.where(series, 1.0, r), kappa
     )
-    big_x = jnp.where(series, x_series, x_polar)
-    return jnp.stack([big_x, _radial(x, y, a, r, kappa), z], axis=-1)
+    return jnp.where(series, x_series, x_polar), _radial(x, y, a, r, kappa)
 
 
 def _ratios(v: Array, kappa: Array) -> tuple[Array, Array, Array]:
     """ca = a / R_T, cb = kappa x / R_T (both bounded by 1) and R_T."""
     v = jnp.asarray(v, jnp.float64)
-    a, _, r = _polar(v, kappa)
-    return a / r, kappa * v[..., 0] / r, r
+    return ratios_xy(v[..., 0], v[..., 1], kappa)
+
+
+def ratios_xy(x: Array, y: Array, kappa: Array) -> tuple[Array, Array, Array]:
+    """:func:`_ratios` from the coordinate arrays x, y (structure of arrays)."""
+    a, _, r = _polar_xy(x, y, kappa)
+    return a / r, kappa * x / r, r
 
 
 def unbend_jacobian(v: Array, kappa: Array) -> Array:
