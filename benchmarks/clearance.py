@@ -201,23 +201,20 @@ def bench_jacobian(repeats):
             ts = timed(fn, (rp, v, lam), repeats)
             ours = stats(t * m, ts)
             emit(name="safety_jacobian", params=params, **ours)
-            if rname == "Cuboid":
-                # peer: jax.jacfwd of the single-pair kernels, vmapped (what the closed
-                # form replaced for regular robots; still the path for bent robots)
-                ref = lambda rp_, v_, lam_, robot=robot, form=form: (  # noqa: E731
-                    _residuals_and_jacobian_autodiff(
-                        form, robot, rp_, obstacles, op, v_, lam_, zero
-                    )
-                )
-                peer = stats(t * m, timed(ref, (rp, v, lam), repeats))
-                emit(name="safety_jacobian_jacfwd", params=params, **peer)
-                emit(
-                    name="ratio",
-                    variant="safety_jacobian / safety_jacobian_jacfwd",
-                    params=params,
-                    median=ours["median"] / peer["median"],
-                    units="x",
-                )
+            # peer: jax.jacfwd of the single-pair kernels, vmapped (what the closed
+            # form replaced, for both robot kinds)
+            ref = lambda rp_, v_, lam_, robot=robot, form=form: (  # noqa: E731
+                _residuals_and_jacobian_autodiff(form, robot, rp_, obstacles, op, v_, lam_, zero)
+            )
+            peer = stats(t * m, timed(ref, (rp, v, lam), repeats))
+            emit(name="safety_jacobian_jacfwd", params=params, **peer)
+            emit(
+                name="ratio",
+                variant="safety_jacobian / safety_jacobian_jacfwd",
+                params=params,
+                median=ours["median"] / peer["median"],
+                units="x",
+            )
 
 
 def bench_agreement():

@@ -239,8 +239,8 @@ def test_grid_matches_single_calls(form, bent):
 @pytest.mark.parametrize("form", ["multiplier", "paper"])
 @pytest.mark.parametrize("bent", [False, True])
 def test_jacobian_matches_finite_differences(form, bent):
-    # the regular robot's Jacobian is closed form (collision/_grid_jacobian.py), the
-    # bent robot's is jax.jacfwd of the kernels: both against central differences
+    # the closed-form Jacobians (collision/_grid_jacobian.py) of both robot kinds
+    # against central differences
     robot, rp, obstacles, op, v, lam = _grid_inputs(t=3, m=2, bent=bent, seed=4)
     jac = residuals_and_jacobian(form, robot, rp, obstacles, op, v, lam)
     base = jac.residuals.stacked()
@@ -362,6 +362,61 @@ def test_regular_closed_form_jacobian_equals_autodiff(form, shared):
         np.asarray(jitted(v).quaternion),
         np.asarray(residuals_and_jacobian(form, robot, rp, obstacles, op, v, lam).quaternion),
         atol=1e-14,
+    )
+
+
+@pytest.mark.parametrize("form", ["multiplier", "paper"])
+@pytest.mark.parametrize(
+    "curvatures",
+    [
+        # per-node curvatures through 0 (series branch of unbend: every |kappa| < 0.05
+        # is not the case, so both branches are evaluated), both signs, near the limit
+        # |kappa| < 1/sigma_2 = 1
+        (-0.9, -0.3, -1e-10, 0.0, 1e-10, 0.04, 0.5, 0.95),
+        # all |kappa| >= 0.05: the atan2 branch alone
+        (-0.9, -0.3, -0.05, 0.05, 0.1, 0.3, 0.6, 0.95),
+        # one curvature shared by every node, exactly 0
+        0.0,
+    ],
+)
+def test_bent_closed_form_jacobian_equals_autodiff(form, curvatures):
+    """The closed-form bent-robot Jacobian (structure of arrays, the robot's own
+    terms by jvp) equals jax.jacfwd of the single-pair kernels: every block, the
+    eight corner rows included, with batched and shared curvature, exponents 1.5 to
+    200, closest points on the centreline, on an axis and at an obstacle centre."""
+    from lpjax.collision.constraints import _residuals_and_jacobian_autodiff
+
+    t, m = 8, 4
+    _, rp, obstacles, op, v, lam = _grid_inputs(t=t, m=m, bent=False, seed=11)
+    rng = np.random.default_rng(11)
+    shared = np.ndim(curvatures) == 0
+    if shared:
+        half_lengths, p = jnp.array([3.0, 1.0, 0.5]), jnp.asarray(20.0)
+    else:  # per-node shapes and exponents 1.5 .. 200
+        sizes = np.c_[rng.uniform(1.0, 4.0, t), np.ones(t), rng.uniform(0.3, 1.5, t)]
+        half_lengths = jnp.asarray(sizes)
+        p = jnp.asarray([2.0, 4.0, 7.5, 20.0, 200.0, 1.5, 60.0, 3.0])
+    robot = build(
+        lpjax.BentCuboid, half_lengths=half_lengths, curvature=jnp.asarray(curvatures), p=p
+    )
+    obstacles = build(
+        lpjax.Cuboid, half_lengths=obstacles.half_lengths, p=jnp.asarray([2.0, 200.0, 1.5, 9.0])
+    )
+    v, centre = _special_points(rp, op, v)
+    v = v.at[3, 2, 0].set(0.0)  # x = 0: on the bend's symmetry plane
+    margin = jnp.asarray(0.05)
+    ref = _residuals_and_jacobian_autodiff(form, robot, rp, obstacles, op, v, lam, margin)
+    got = residuals_and_jacobian(form, robot, rp, obstacles, op, v, lam, margin=0.05)
+    assert got.names == ref.names and len(got.names) == 14
+    for name in ("position", "quaternion", "curvature", "v", "lam"):
+        a, b = np.array(getattr(got, name)), np.array(getattr(ref, name))
+        assert a.shape == b.shape, name
+        assert np.all(np.isfinite(a)), name
+        a[centre], b[centre] = 0.0, 0.0
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=name)
+    assert np.any(np.asarray(got.curvature)[..., 6:] != 0)  # the corners move with kappa
+    np.testing.assert_allclose(
+        np.asarray(got.residuals.stacked()), np.asarray(ref.residuals.stacked()), atol=1e-12
     )
 
 

@@ -83,7 +83,7 @@ from .._pytree import build, is_concrete, pytree_dataclass
 from ..geometry.shapes import CORNER_SIGNS, BentCuboid, Cuboid
 from ..se3 import Pose
 from . import _kernels as K
-from ._grid_jacobian import regular_grid_jacobian
+from ._grid_jacobian import grid_jacobian
 
 Array = jax.Array
 
@@ -518,22 +518,19 @@ def _jac_kernel(form):
 
 @partial(jax.jit, static_argnums=0)
 def _residuals_and_jacobian(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin):
-    if not isinstance(robot, BentCuboid):  # closed form, structure of arrays (1.7-2.3x)
-        eq, ineq, d_pos, d_quat, d_v, d_lam = regular_grid_jacobian(
-            form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
-        )
-        names = residual_names(robot, form)
-        return SafetyJacobian(
-            residuals=SafetyResiduals(eq=eq, ineq=ineq, names=names),
-            position=d_pos,
-            quaternion=d_quat,
-            curvature=jnp.zeros(eq.shape[:2] + (len(names),)),
-            v=d_v,
-            lam=d_lam,
-            names=names,
-        )
-    return _residuals_and_jacobian_autodiff(
+    # closed form, structure of arrays (collision/_grid_jacobian.py)
+    eq, ineq, d_pos, d_quat, d_k, d_v, d_lam = grid_jacobian(
         form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
+    )
+    names = residual_names(robot, form)
+    return SafetyJacobian(
+        residuals=SafetyResiduals(eq=eq, ineq=ineq, names=names),
+        position=d_pos,
+        quaternion=d_quat,
+        curvature=d_k,
+        v=d_v,
+        lam=d_lam,
+        names=names,
     )
 
 
@@ -541,8 +538,9 @@ def _residuals_and_jacobian(form, robot, robot_poses, obstacles, obstacle_poses,
 def _residuals_and_jacobian_autodiff(
     form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
 ):
-    """``jax.jacfwd`` of the single-pair kernels, vmapped (bent robots; the reference
-    for the closed form of regular robots in the tests)."""
+    """``jax.jacfwd`` of the single-pair kernels, vmapped: the reference for the
+    closed form of :mod:`lpjax.collision._grid_jacobian` in the tests and the
+    benchmark."""
     fn = _grid_fn(form, robot, obstacles, _jac_kernel(form))
     res, d_pos, d_quat, d_k, d_v, d_lam = fn(
         robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
@@ -568,12 +566,15 @@ def residuals_and_jacobian(
     lam: Array | None = None,
     margin: float | Array = 0.0,
 ) -> SafetyJacobian:
-    """Jitted residuals and forward-mode Jacobians over (time nodes x obstacles).
+    """Jitted residuals and their exact Jacobians over (time nodes x obstacles).
 
     Arguments as in :func:`residuals_grid`. The Jacobians are of the stacked
     residuals ``[eq, ineq]`` with respect to the robot position, quaternion,
-    curvature, ``v`` and ``lam`` (one ``jax.jacfwd`` per pair, vmapped), i.e. the
-    blocks a collocation NLP needs. Obstacles are data (no derivative).
+    curvature, ``v`` and ``lam``, i.e. the blocks a collocation NLP needs, in
+    closed form on structure-of-arrays grids (:mod:`lpjax.collision._grid_jacobian`;
+    equal to ``jax.jacfwd`` of the single-pair kernels to rounding). Obstacles are
+    data (no derivative). A non-finite ``v`` or ``lam`` inside a jit gives NaN
+    everywhere.
 
     Returns:
         :class:`SafetyJacobian` with leading shape (T, M).
