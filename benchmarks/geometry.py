@@ -14,7 +14,15 @@ arithmetic (what writing the outputs alone costs here), and the speed-up jax / n
 with the ceiling numpy / floor that no kernel can pass. Not a test: nothing is
 asserted.
 
-    .venv/bin/python benchmarks/geometry.py [--points N] [--repeats R]
+    .venv/bin/python benchmarks/geometry.py [--points N] [--repeats R] [--malloc-tuned]
+
+``--malloc-tuned`` re-runs the script with glibc's ``MALLOC_MMAP_THRESHOLD_`` and
+``MALLOC_TRIM_THRESHOLD_`` raised (set before the process starts, so for numpy and
+JAX alike; every record then carries ``"malloc_tuned": true``). By default glibc
+serves each buffer above its mmap threshold (at most 32 MiB) with fresh pages and
+unmaps it when freed, so every call of a 10^6-point kernel page-faults its
+temporaries and outputs in again: ``perf`` showed 41 % of the JAX run time in the
+kernel (page faults, page clearing) on 2026-12-21.
 """
 
 from __future__ import annotations
@@ -24,14 +32,20 @@ import functools
 import json
 import os
 import platform
+import sys
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": str(2**32), "MALLOC_TRIM_THRESHOLD_": str(2**33)}
+if "--malloc-tuned" in sys.argv and any(os.environ.get(k) != v for k, v in _MALLOC_ENV.items()):
+    # glibc reads these once, at start-up: re-execute with them set
+    os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **_MALLOC_ENV})
 
-import lpjax  # noqa: F401  (x64)
-from lpjax.geometry import BentCuboid, Cuboid
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import lpjax  # noqa: E402, F401  (x64)
+from lpjax.geometry import BentCuboid, Cuboid  # noqa: E402
 
 
 def _floor_kernel(v):
@@ -109,6 +123,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=1_000_000)
     parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument(
+        "--malloc-tuned",
+        action="store_true",
+        help="raise glibc's mmap and trim thresholds (module docstring)",
+    )
     args = parser.parse_args()
     n = args.points
     common = {
@@ -120,6 +139,7 @@ def main() -> None:
         "machine": platform.machine(),
         "jax": jax.__version__,
         "numpy": np.__version__,
+        "malloc_tuned": bool(args.malloc_tuned),
     }
     rng = np.random.default_rng(0)
     hl = np.array([2.0, 1.0, 1.0])

@@ -319,6 +319,21 @@ def _special_points(rp, op, v):
     return jnp.asarray(v), (2, 1)
 
 
+def _assert_jacobians_equal(got, ref, centre, tol, res_tol):
+    """Every Jacobian block and the residuals of two SafetyJacobians agree; at the
+    obstacle-centre pair ``centre`` (ill-conditioned Hessian) only finiteness."""
+    assert got.names == ref.names
+    for name in ("position", "quaternion", "curvature", "v", "lam"):
+        a, b = np.array(getattr(got, name)), np.array(getattr(ref, name))
+        assert a.shape == b.shape, name
+        assert np.all(np.isfinite(a)), name
+        a[centre], b[centre] = 0.0, 0.0
+        np.testing.assert_allclose(a, b, rtol=tol, atol=tol, err_msg=name)
+    np.testing.assert_allclose(
+        np.asarray(got.residuals.stacked()), np.asarray(ref.residuals.stacked()), atol=res_tol
+    )
+
+
 @pytest.mark.parametrize("form", ["multiplier", "paper"])
 @pytest.mark.parametrize("shared", [False, True])
 def test_regular_closed_form_jacobian_equals_autodiff(form, shared):
@@ -346,16 +361,7 @@ def test_regular_closed_form_jacobian_equals_autodiff(form, shared):
     margin = jnp.asarray(0.05)
     ref = _residuals_and_jacobian_autodiff(form, robot, rp, obstacles, op, v, lam, margin)
     got = residuals_and_jacobian(form, robot, rp, obstacles, op, v, lam, margin=0.05)
-    assert got.names == ref.names
-    for name in ("position", "quaternion", "curvature", "v", "lam"):
-        a, b = np.array(getattr(got, name)), np.array(getattr(ref, name))
-        assert a.shape == b.shape, name
-        assert np.all(np.isfinite(a)), name
-        a[centre], b[centre] = 0.0, 0.0
-        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10, err_msg=name)
-    np.testing.assert_allclose(
-        np.asarray(got.residuals.stacked()), np.asarray(ref.residuals.stacked()), atol=1e-13
-    )
+    _assert_jacobians_equal(got, ref, centre, tol=1e-10, res_tol=1e-13)
     # and the same under an outer jit
     jitted = jax.jit(lambda v_: residuals_and_jacobian(form, robot, rp, obstacles, op, v_, lam))
     np.testing.assert_allclose(
@@ -407,17 +413,9 @@ def test_bent_closed_form_jacobian_equals_autodiff(form, curvatures):
     margin = jnp.asarray(0.05)
     ref = _residuals_and_jacobian_autodiff(form, robot, rp, obstacles, op, v, lam, margin)
     got = residuals_and_jacobian(form, robot, rp, obstacles, op, v, lam, margin=0.05)
-    assert got.names == ref.names and len(got.names) == 14
-    for name in ("position", "quaternion", "curvature", "v", "lam"):
-        a, b = np.array(getattr(got, name)), np.array(getattr(ref, name))
-        assert a.shape == b.shape, name
-        assert np.all(np.isfinite(a)), name
-        a[centre], b[centre] = 0.0, 0.0
-        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=name)
+    assert len(got.names) == 14
+    _assert_jacobians_equal(got, ref, centre, tol=1e-9, res_tol=1e-12)
     assert np.any(np.asarray(got.curvature)[..., 6:] != 0)  # the corners move with kappa
-    np.testing.assert_allclose(
-        np.asarray(got.residuals.stacked()), np.asarray(ref.residuals.stacked()), atol=1e-12
-    )
 
 
 def test_regular_closed_form_jacobian_propagates_nan_under_jit():
