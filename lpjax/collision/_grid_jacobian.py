@@ -139,7 +139,7 @@ def grid_jacobian(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, m
         flat = stack([cols[d][r] for r in range(len(res)) for d in ds])
         return flat.reshape(flat.shape[:2] + (len(res), len(ds)))
 
-    bent = len(cols) == 11
+    bent = isinstance(robot, BentCuboid)
     return (
         stack(eq),
         stack(ineq),
@@ -272,8 +272,9 @@ def _columns(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin
     else:
         f, g_f, h_f = _lp_all(vv, _rows(robot.half_lengths, 1), _scalar(robot.p, 1))
         d_gf = [[h_f[min(i, j), max(i, j)] for i in range(3)] for j in range(3)]
-        qnu = vv
+        qnu = vv if form == "paper" else None
         d_qnu = [[jnp.ones_like(zero) if i == j else zero for i in range(3)] for j in range(3)]
+        d_qnu = d_qnu if form == "paper" else None
 
     # directions: position (3), quaternion (4), v (3)
     dws = [[Ro[j][i] for i in range(3)] for j in range(3)]
