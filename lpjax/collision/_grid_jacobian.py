@@ -58,13 +58,21 @@ from ._kernels import _FLOOR
 Array = jax.Array
 
 
-def _lp_all(x: list[Array], s: list[Array], p: Array):
-    """(N, grad N, Hessian N as {(i, j): H_ij, i <= j}) of coordinate lists (SoA)."""
+def _scaled(x: list[Array], s: list[Array]):
+    """(safe, m, r): m = max_i |x_i| / s_i (1 at the origin, where safe is False) and
+    r_i = |x_i| / (s_i m) floored at _FLOOR, the guards of
+    :func:`lpjax.collision._kernels.lp_value_grad`. m is held constant in
+    derivatives: m S(a/m)^(1/p) = N(a) for every m > 0."""
     a = [jnp.abs(xi) / si for xi, si in zip(x, s, strict=True)]
     m = jnp.maximum(jnp.maximum(a[0], a[1]), a[2])
     safe = m > 0
-    m_s = jnp.where(safe, m, 1.0)
-    r = [jnp.maximum(jnp.where(safe, ai / m_s, 0.5), _FLOOR) for ai in a]
+    m_s = jax.lax.stop_gradient(jnp.where(safe, m, 1.0))
+    return safe, m_s, [jnp.maximum(jnp.where(safe, ai / m_s, 0.5), _FLOOR) for ai in a]
+
+
+def _lp_all(x: list[Array], s: list[Array], p: Array):
+    """(N, grad N, Hessian N as {(i, j): H_ij, i <= j}) of coordinate lists (SoA)."""
+    safe, m_s, r = _scaled(x, s)
     la = [_fm.log(ri) for ri in r]
     big_s = jnp.exp(p * la[0]) + jnp.exp(p * la[1]) + jnp.exp(p * la[2])
     ls_p = _fm.log(big_s) / p
@@ -153,13 +161,9 @@ def grid_jacobian(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, m
 
 def _lp_value_grad(x: list[Array], s: list[Array], p: Array):
     """(N, grad N) of coordinate lists: the log form of
-    :func:`lpjax.collision._kernels.lp_value_grad` (same guards), structure of arrays."""
-    a = [jnp.abs(xi) / si for xi, si in zip(x, s, strict=True)]
-    m = jnp.maximum(jnp.maximum(a[0], a[1]), a[2])
-    safe = m > 0
-    # m is held constant in derivatives: m S(a/m)^(1/p) = N(a) for every m > 0.
-    m_s = jax.lax.stop_gradient(jnp.where(safe, m, 1.0))
-    r = [jnp.maximum(jnp.where(safe, ai / m_s, 0.5), _FLOOR) for ai in a]
+    :func:`lpjax.collision._kernels.lp_value_grad` (same guards), structure of arrays,
+    with the gradient from the powers already formed (no exp beyond the value's)."""
+    safe, m_s, r = _scaled(x, s)
     e = [jnp.exp(p * _fm.log(ri)) for ri in r]  # r_i^p
     big_s = e[0] + e[1] + e[2]
     q = jnp.exp(_fm.log(big_s) / p)  # S^(1/p) = N / m
