@@ -484,7 +484,10 @@ def cmd_check(args: argparse.Namespace) -> int:
         finite = np.isfinite(value)
         min_value = np.where(finite, value, -np.inf).min(axis=1)
         nearest = np.argmin(np.where(finite, value, -np.inf), axis=1)
+        lower = _lower_bounds(robot, poses, obstacles, res, chunk=args.chunk)
+        certified_pair = res["converged"] | (lower > 1.0)
         converged = res["converged"].all(axis=1)
+        certified = certified_pair.all(axis=1)
         unsafe = min_value <= 1.0
         names = [o.name for o in scenario.obstacles]
         lio.atomic_savez(
@@ -492,6 +495,8 @@ def cmd_check(args: argparse.Namespace) -> int:
             value=value,
             point=res["point"],
             converged=res["converged"],
+            lower=lower,
+            certified=certified_pair,
             multiplier=res["multiplier"],
             min_value=min_value,
             nearest=nearest,
@@ -508,6 +513,7 @@ def cmd_check(args: argparse.Namespace) -> int:
             "n_obstacles": m,
             "n_unsafe": int(unsafe.sum()),
             "n_not_converged": int((~converged).sum()),
+            "n_uncertified": int((~certified).sum()),
             "n_non_finite": int((~finite).sum()),
             "unsafe_per_obstacle": {
                 nm: int((value[:, j] <= 1.0).sum()) for j, nm in enumerate(names)
@@ -522,13 +528,43 @@ def cmd_check(args: argparse.Namespace) -> int:
         lio.atomic_write_json(tmp / "check.json", summary)
     print(
         f"{n} poses x {m} obstacles: {summary['n_unsafe']} unsafe (clearance <= 1), "
-        f"{summary['n_not_converged']} not converged; min clearance "
+        f"{summary['n_not_converged']} not converged ({summary['n_uncertified']} of them "
+        "not certified clear by the lower bound); min clearance "
         f"{summary['min_clearance']:.6g} at pose {i_min} ({summary['min_clearance_obstacle']}); "
         f"{seconds:.2f} s"
     )
     print(f"wrote {Path(args.out) / 'check.npz'} and {Path(args.out) / 'check.json'}")
-    ok = summary["n_unsafe"] == 0 and summary["n_not_converged"] == 0
+    ok = summary["n_unsafe"] == 0 and summary["n_uncertified"] == 0
     return EXIT_OK if ok else EXIT_NOT_SOLVED
+
+
+def _lower_bounds(robot, poses, obstacles, res, *, chunk: int):
+    """(N, M) certified lower bounds (:func:`lpjax.collision.clearance_lower_bound`) of
+    the pairs whose clearance solve did not converge, at their returned points (the
+    value itself where it did: it is then exact)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from .collision.bounds import clearance_lower_bound
+    from .se3 import Pose
+
+    lower = np.array(res["value"], dtype=np.float64, copy=True)
+    for j, (shape, opose) in enumerate(obstacles):
+        idx = np.nonzero(~res["converged"][:, j])[0]
+        for s in range(0, idx.size, chunk):
+            sel = idx[s : s + chunk]
+            k = sel.size
+            pad = np.concatenate([sel, np.repeat(sel[-1:], chunk - k)])  # one compiled size
+            blk = poses[pad]
+            lo = clearance_lower_bound(
+                robot,
+                Pose(jnp.asarray(blk[:, :3]), jnp.asarray(blk[:, 3:])),
+                shape,
+                opose,
+                jnp.asarray(res["point"][pad, j]),
+            )
+            lower[sel, j] = np.asarray(lo)[:k]
+    return lower
 
 
 # --------------------------------------------------------------------------- validate etc.
@@ -744,10 +780,12 @@ def build_parser() -> argparse.ArgumentParser:
             "stderr for large files. Memory: 56 bytes per pose plus 41 bytes per\n"
             "(pose, obstacle) pair, at most 5e7 pairs. Writes to DIR:\n"
             "  check.npz   value (N, M), point (N, M, 3) robot-frame closest points,\n"
-            "              converged (N, M), multiplier (N, M), min_value (N,),\n"
+            "              converged (N, M), lower (N, M) certified lower bounds of the\n"
+            "              unconverged pairs (the value where converged), certified (N, M)\n"
+            "              = converged or lower > 1, multiplier (N, M), min_value (N,),\n"
             "              nearest (N,) obstacle index, unsafe (N,), obstacle_names (M,)\n"
-            "  check.json  summary: counts of unsafe / not converged poses, the minimum\n"
-            "              clearance and where, timing\n"
+            "  check.json  summary: counts of unsafe / not converged / uncertified\n"
+            "              poses, the minimum clearance and where, timing\n"
             "Pose file: N rows of  x y z qw qx qy qz  (.npy array of shape (N, 7), or .csv\n"
             "with commas or spaces, '#' comments and one optional header line);\n"
             "quaternions scalar first, unit norm within 1e-6.\n"
@@ -755,8 +793,9 @@ def build_parser() -> argparse.ArgumentParser:
             "already sets --xla_force_host_platform_device_count, check makes one CPU\n"
             "device per available core and spreads every chunk over them.\n\n" + ROBOT_SPEC_HELP
         ),
-        epilog="exit codes: 0 every pose safe and converged; 1 some pose unsafe or not\n"
-        "            converged; 2 bad input; 3 internal error; 130 interrupted",
+        epilog="exit codes: 0 every pose safe, each pair converged or certified clear by the\n"
+        "            lower bound; 1 some pose unsafe or uncertain; 2 bad input; 3 internal\n"
+        "            error; 130 interrupted",
     )
     c.add_argument("robot", metavar="ROBOT_SPEC", help="robot shape, e.g. cuboid:2,1,1:p=200")
     c.add_argument("--poses", required=True, metavar="FILE", help="poses, .npy (N, 7) or .csv")

@@ -539,6 +539,50 @@ def test_check_all_safe_exits_0(tmp_path, capsys, fake_clearance):
     assert json.loads((tmp_path / "o" / "check.json").read_text())["n_unsafe"] == 0
 
 
+def test_check_unconverged_pairs_pass_only_when_the_lower_bound_certifies_them(
+    tmp_path, capsys, monkeypatch
+):
+    # A clearance that never converges and reports 2.0 everywhere (an "achieved value"
+    # that means nothing): poses far from every obstacle are certified clear by the
+    # separating-plane bound, a pose inside an obstacle is not, whatever the value says.
+    def unconverged(robot, robot_pose, obstacle, obstacle_pose):
+        c = robot_pose.position.shape[0]
+        return type(
+            "C",
+            (),
+            {
+                "value": jnp.full(c, 2.0),
+                "point": jnp.zeros((c, 3)),
+                "converged": jnp.zeros(c, dtype=bool),
+                "multiplier": jnp.ones(c),
+            },
+        )
+
+    monkeypatch.setattr(cli, "_get_clearance", lambda: unconverged)
+    poses = _poses(3, spread=0.5)
+    poses[:, :3] += 40.0  # far from everything
+    np.save(tmp_path / "far.npy", poses)
+    args = ["check", "bent:5,1,1:k=0.3:p=20", "--obstacles", "paper-rigid"]
+    code, stdout, _ = run(
+        args + ["--poses", str(tmp_path / "far.npy"), "--out", str(tmp_path / "a")], capsys
+    )
+    summary = json.loads((tmp_path / "a" / "check.json").read_text())
+    assert code == 0, stdout
+    assert summary["n_not_converged"] == 3 and summary["n_uncertified"] == 0
+    z = lio.load_npz(tmp_path / "a" / "check.npz")
+    assert np.all(z["certified"]) and np.all(z["lower"] > 1.0) and not np.any(z["converged"])
+    sc = load_scenario("paper-rigid")
+    poses[0, :3] = np.asarray(sc.build_obstacles()[0][1].position)  # centred in the obstacle
+    np.save(tmp_path / "in.npy", poses)
+    code, stdout, _ = run(
+        args + ["--poses", str(tmp_path / "in.npy"), "--out", str(tmp_path / "b")], capsys
+    )
+    summary = json.loads((tmp_path / "b" / "check.json").read_text())
+    z = lio.load_npz(tmp_path / "b" / "check.npz")
+    assert code == 1 and summary["n_unsafe"] == 0 and summary["n_uncertified"] == 1
+    assert z["lower"][0].min() < 1.0 and not z["certified"][0].all() and z["certified"][1:].all()
+
+
 def test_check_bad_pose_file(tmp_path, capsys, fake_clearance):
     np.save(tmp_path / "p.npy", np.zeros((3, 6)))
     code, _, err = run(

@@ -7,8 +7,12 @@
   obstacle_pose)``, the minimum of the obstacle's body function over the
   robot's solid body, batched, jit-able, differentiable by implicit
   differentiation of the KKT system.
+* :mod:`lpjax.collision.bounds`: ``clearance_lower_bound``, a certified lower
+  bound of the same minimum from separating planes (weak duality), for pairs
+  whose Newton solve did not converge.
 """
 
+from .bounds import clearance_lower_bound as clearance_lower_bound
 from .clearance import DEFAULT_CHUNK_SIZE as DEFAULT_CHUNK_SIZE
 from .clearance import Clearance as Clearance
 from .clearance import clearance as clearance
