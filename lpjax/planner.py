@@ -96,6 +96,7 @@ import scipy.sparse.linalg as spla
 
 from . import _config  # noqa: F401  (x64)
 from ._pytree import build
+from .collision.bounds import clearance_lower_bound
 from .collision.clearance import clearance
 from .io import atomic_savez, atomic_write_json, json_safe
 from .reachability import Reachability, corridor_path, reachability
@@ -137,6 +138,9 @@ CLEARANCE_BLOCK = 512
 #: Dense-check deficit (1 - clearance) above which a node is inserted instead of
 #: raising margins (see :meth:`Planner.refine`).
 INSERT_DEFICIT = 0.01
+#: A node's clearance this far below the value at its tracked closest point means
+#: the NLP follows another (local) minimum than the global one (:meth:`Planner.refine`).
+BRANCH_TOLERANCE = 1e-4
 
 _STATUS = {
     Status.SOLVED: "solved",
@@ -477,6 +481,7 @@ class Planner:
         )
         self.compiled: CompiledNLP | None = None
         self.compile_seconds = 0.0
+        self.switched = 0  # node pairs moved to another branch by the last refine()
         self.clearance_seconds = 0.0
         self._clearance_memo: tuple[Transcription, bytes, dict[str, Any]] | None = None
         #: collision pairs (N, M) in the NLP (None: all); see :meth:`prepare_stage`
@@ -597,7 +602,8 @@ class Planner:
         tr = self.transcription
         tau = self.dense_tau()
         cl = self.clearance_at(tr.guess_from_x(x), tau, p)
-        val = np.where(cl["converged"], cl["value"], 0.0)  # unconverged: keep the pair
+        # unconverged: the certified lower bound (a pair that may be close is kept)
+        val = np.where(cl["converged"], cl["value"], cl["lower"])
         t = tr.tau
         lo = np.searchsorted(tau, t[np.maximum(np.arange(t.size) - 1, 0)], side="left")
         hi = np.searchsorted(tau, t[np.minimum(np.arange(t.size) + 1, t.size - 1)], "right")
@@ -996,7 +1002,13 @@ class Planner:
 
         Samples whose Newton solve did not converge within the default iteration count
         (degenerate flat-on-flat contacts need more) are solved again with
-        ``RETRY_ITERATIONS``; ``converged`` reports the final state.
+        ``RETRY_ITERATIONS``; ``converged`` reports the final state. ``lower`` is the
+        certified lower bound of :func:`~lpjax.collision.clearance_lower_bound` (at
+        the returned points), and ``certified`` is ``converged | (lower >= 1)``: the
+        sample's value is exact, or the pair is proven clear whatever the Newton
+        solve did (on curved-passage 35 of 5200 dense pairs, flat along z on both
+        bodies, ended unconverged at values 1.19-1.22 with bounds within 0.003 of
+        them; before the bound each of them forced a node insertion).
 
         The last result is memoised (keyed by the bytes of the path, ``tau``, ``p`` and
         ``iterations``): after a stage, :meth:`wake_pairs` and the dense safety check
@@ -1017,12 +1029,13 @@ class Planner:
         out = self._timed_clearance(guess, tau, p, iterations)
         if iterations is None and not np.all(out["converged"]):
             again = self._timed_clearance(guess, tau, p, RETRY_ITERATIONS)
+            keep = out["converged"]
             for key in ("value", "converged", "point", "multiplier"):
                 out[key] = np.where(
-                    out["converged"].reshape(out["converged"].shape + (1,) * (out[key].ndim - 2)),
-                    out[key],
-                    again[key],
+                    keep.reshape(keep.shape + (1,) * (out[key].ndim - 2)), out[key], again[key]
                 )
+            out["lower"] = np.maximum(out["lower"], again["lower"])  # both are valid bounds
+        out["certified"] = out["converged"] | (out["lower"] >= 1.0)
         return out
 
     def _timed_clearance(
@@ -1064,20 +1077,21 @@ class Planner:
         quat = jnp.asarray(samp["quaternion"])
         kap = jnp.asarray(samp["curvature"])
         pr = min(p, self.scenario.robot.shape.p)
-        vals, conv, pts, lam = [], [], [], []
+        vals, conv, pts, lam, low = [], [], [], [], []
         for j in range(tr.n_obs):
             obs, opose = tr.obstacle(j, jnp.asarray(min(p, tr._obs[j]["p"])))
             robot = tr.robot_shape(kap if tr.bendable else 0.0, jnp.asarray(pr))
-            c = clearance(
-                robot, build(Pose, position=pos, quaternion=quat), obs, opose, iterations=iterations
-            )
+            rpose = build(Pose, position=pos, quaternion=quat)
+            c = clearance(robot, rpose, obs, opose, iterations=iterations)
             vals.append(np.asarray(c.value))
             conv.append(np.asarray(c.converged))
             pts.append(np.asarray(c.point))
             lam.append(np.asarray(c.multiplier))
+            low.append(np.asarray(clearance_lower_bound(robot, rpose, obs, opose, c.point)))
         return {
             "value": np.stack(vals, axis=1)[:k],
             "converged": np.stack(conv, axis=1)[:k],
+            "lower": np.stack(low, axis=1)[:k],
             "point": np.stack(pts, axis=1)[:k],
             "multiplier": np.stack(lam, axis=1)[:k],
             "samples": {key: val[:k] for key, val in samp.items()},
@@ -1095,6 +1109,12 @@ class Planner:
     ) -> tuple[np.ndarray, np.ndarray, int, Any]:
         """React to a failed dense check; returns ``(x, margin, nodes inserted, y)``.
 
+        First, branches: where a node's own clearance is below 1 and below the value
+        at the closest point the NLP tracks for that pair (:meth:`_branch_mismatch`),
+        those pairs get the clearance solver's closest points and nothing else
+        changes (``self.switched`` counts them); the re-solve then keeps the part of
+        the body clear that actually touches. Otherwise:
+
         In every interval between nodes with an unsafe sample: if the deficit
         ``1 - clearance`` exceeds ``INSERT_DEFICIT`` (or a clearance solve did not
         converge), or a bracketing node already had its margins raised by an earlier
@@ -1108,6 +1128,17 @@ class Planner:
         """
         tr = self.transcription
         t = tr.tau
+        self.switched = 0
+        switch = self._branch_mismatch(x, dense_tau, val, conv)
+        if switch.any():
+            # The tracked closest points are stationary points the NLP followed, not
+            # the global minimisers: the robot touches that obstacle in a second place.
+            # Give each such obstacle a second contact column (its own closest points,
+            # started at the clearance solver's global ones), so that both places are
+            # kept clear (moving the one column over makes the other dip: on
+            # curved-passage the two ends of the concave face then took turns).
+            self.switched = int(switch.sum())
+            return self._add_contacts(x, margin, switch)
         idx = np.clip(np.searchsorted(t, dense_tau, side="right") - 1, 0, t.size - 2)
         bad = (val < 1.0) | ~conv
         deficit = np.where(bad, np.maximum(1.0 - val, 0.0), 0.0)
@@ -1140,6 +1171,7 @@ class Planner:
             constraint_form=tr.form,
             p_min=self.schedule[0],
             nodes=nodes,
+            contacts=tr.contacts,
         )
         p = self.schedule[-1]
         old = np.searchsorted(nodes, t)  # where the old nodes went
@@ -1163,6 +1195,106 @@ class Planner:
         self.active = None  # re-chosen by prepare_stage for the new nodes
         return x2, m2, len(new_tau), y2
 
+    def _add_contacts(
+        self, x: np.ndarray, margin: np.ndarray, switch: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, int, Any]:
+        """Rebuild the transcription with a new contact column per obstacle that has a
+        branch mismatch (or, where that obstacle already has a second column, move that
+        column's closest points at the mismatched nodes onto the global ones). The path
+        and every tracked closest point are kept; returns ``refine``'s tuple (the SQP's
+        multipliers are not carried over: the constraint layout changed)."""
+        tr = self.transcription
+        p = self.schedule[-1]
+        g = tr.guess_from_x(x)
+        u = tr.unpack(np.asarray(x))
+        cl = self.clearance_at(g, tr.tau, p)
+        Vg, Lg = closest_points(tr, g, p, {"point": cl["point"], "multiplier": cl["multiplier"]})
+        V = np.array(u["v"])
+        L = None if u["lam"] is None else np.array(u["lam"])
+        contacts = list(tr.contacts)
+        margin = np.array(margin, dtype=np.float64)
+        n_real = len(self.scenario.obstacles)
+        new_cols = []
+        for j in np.unique(np.nonzero(switch)[1]):  # real obstacle j (= its first column)
+            extra = [c for c in range(n_real, len(contacts)) if contacts[c] == j]
+            rows = switch[:, j]
+            if extra:  # move the existing second column where this one misses
+                c = extra[0]
+                V[rows, c] = Vg[rows, j]
+                if L is not None:
+                    L[rows, c] = Lg[rows, j]
+                continue
+            contacts.append(int(j))
+            new_cols.append(j)
+        if new_cols:
+            V = np.concatenate([V, Vg[:, new_cols]], axis=1)
+            if L is not None:
+                L = np.concatenate([L, Lg[:, new_cols]], axis=1)
+            margin = np.concatenate([margin, margin[:, new_cols]], axis=1)
+            tr = Transcription(
+                self.scenario,
+                control_points=tr.n_ctrl,
+                degree=tr.degree,
+                constraint_form=tr.form,
+                p_min=self.schedule[0],
+                nodes=tr.tau,
+                contacts=contacts,
+            )
+            self.transcription = tr
+            self.compiled = None
+            self.active = None  # re-chosen by prepare_stage for the new columns
+        s_nodes = np.asarray(u["s"]) if tr.time_variable else None
+        x2 = tr.pack(g, V, L if tr.layout.has_lambda else None, s=s_nodes)
+        return x2, margin, 0, None
+
+    def real_obstacle_columns(self, values: np.ndarray) -> np.ndarray:
+        """(N, M) column indices: per node and real obstacle, the one of its contact
+        columns with the smallest ``values`` (N, number of columns)."""
+        tr = self.transcription
+        n_real = len(self.scenario.obstacles)
+        out = np.tile(np.arange(n_real), (tr.n_nodes, 1))
+        for c in range(n_real, tr.n_obs):
+            j = int(tr.contacts[c])
+            lower = values[:, c] < values[np.arange(tr.n_nodes), out[:, j]]
+            out[lower, j] = c
+        return out
+
+    def tracked_values(self, x: np.ndarray, p: float) -> np.ndarray:
+        """(N, M): each obstacle's body function at the NLP's closest points ``v`` of
+        ``x`` (robot frame, mapped through the node poses), at exponent ``p``: the
+        clearance the NLP constrains, which for a bendable robot (not convex) may be a
+        local minimum above the global one."""
+        tr = self.transcription
+        u = tr.unpack(jnp.asarray(x))
+        nodes = tr.node_states(u)
+        q = nodes["q"] / jnp.linalg.norm(nodes["q"], axis=1, keepdims=True)
+        pose = build(Pose, position=nodes["pos"], quaternion=q)
+        out = np.empty((tr.n_nodes, tr.n_obs))
+        for j in range(tr.n_obs):
+            obs, opose = tr.obstacle(j, jnp.asarray(min(p, tr._obs[j]["p"])))
+            w = opose.apply_inverse(pose.apply(u["v"][:, j]))
+            out[:, j] = np.asarray(obs.level(w))
+        return out
+
+    def _branch_mismatch(
+        self, x: np.ndarray, dense_tau: np.ndarray, val: np.ndarray, conv: np.ndarray
+    ) -> np.ndarray:
+        """(N, M) real obstacles whose node clearance (converged, below 1) is below the
+        value at every one of its tracked closest points (contact columns) by more than
+        :data:`BRANCH_TOLERANCE`: the robot touches there with another part of its
+        body than the ones the NLP keeps clear (curved-passage: the bent robot hugs
+        the pillar with the middle of its concave face, tracked at 1.003, while its
+        end dips to 0.982)."""
+        tr = self.transcription
+        n_real = len(self.scenario.obstacles)
+        at = np.minimum(np.searchsorted(dense_tau, tr.tau), dense_tau.size - 1)
+        ok = np.isclose(dense_tau[at], tr.tau, rtol=0.0, atol=1e-12)
+        vn, cn = val[at, :n_real], conv[at, :n_real]
+        tracked = self.tracked_values(x, self.schedule[-1])
+        rows = np.arange(tr.n_nodes)[:, None]
+        best = tracked[rows, self.real_obstacle_columns(tracked)]
+        return ok[:, None] & cn & (vn < 1.0) & (best - vn > BRANCH_TOLERANCE) & self._interior()
+
     # ------------------------------------------------------------------ results
     def collocation_data(self, x: np.ndarray, p: float, margin: np.ndarray, tf: float) -> Any:
         tr = self.transcription
@@ -1182,6 +1314,7 @@ class Planner:
         nr = np.zeros_like(V)
         no = np.zeros_like(V)
         lam = np.zeros(V.shape[:2])
+        level = np.zeros(V.shape[:2])
         for j in range(tr.n_obs):
             obs, opose = tr.obstacle(j, jnp.asarray(min(p, tr._obs[j]["p"])))
             for i in range(tr.n_nodes):
@@ -1189,6 +1322,7 @@ class Planner:
                 pose = Pose(np.asarray(nodes["pos"][i]), qn[i])
                 gf = np.asarray(robot.grad(jnp.asarray(V[i, j])))
                 w = opose.apply_inverse(pose.apply(jnp.asarray(V[i, j])))
+                level[i, j] = float(obs.level(w))
                 go = np.asarray(opose.rotate(obs.grad(w)))
                 nr[i, j] = np.asarray(pose.rotate(jnp.asarray(gf)))
                 no[i, j] = go
@@ -1198,14 +1332,18 @@ class Planner:
             lam = np.array(u["lam"])
             if off is not None:
                 lam[off] = np.asarray(cl["multiplier"])[off]
+        # one column per real obstacle: the contact (of two, where a second one was
+        # added) with the lower value at its closest point
+        cols = self.real_obstacle_columns(level)
+        rows = np.arange(tr.n_nodes)[:, None]
         return CollocationData(
             t=tr.tau * tf,
-            closest_points=V,
-            multipliers=lam,
-            clearance=cl["value"],
-            normals_robot=nr,
-            normals_obstacle=no,
-            margins=np.asarray(margin, dtype=np.float64),
+            closest_points=V[rows, cols],
+            multipliers=lam[rows, cols],
+            clearance=np.asarray(cl["value"])[rows, cols],
+            normals_robot=nr[rows, cols],
+            normals_obstacle=no[rows, cols],
+            margins=np.asarray(margin, dtype=np.float64)[rows, cols],
         )
 
     def trajectory(self, guess: SplineGuess, tau: np.ndarray, s_nodes: Any) -> Any:
@@ -1555,7 +1693,7 @@ def plan(
             g = tr.guess_from_x(x)
             cl = pl_.clearance_at(g, dense_tau, p_last)
             val = cl["value"]
-            conv = cl["converged"]
+            conv = cl["certified"]  # converged, or proven clear by the lower bound
             dense_min = float(np.min(val))
             bad = (val < 1.0) | ~conv
             if not np.any(bad):
@@ -1568,11 +1706,15 @@ def plan(
                 )
                 break
             x, margin, inserted, y = pl_.refine(x, margin, dense_tau, val, conv, y)
-            what = (
-                f"{inserted} nodes inserted (N = {pl_.transcription.n_nodes})"
-                if inserted
-                else f"node margins raised to at most {margin.max():.4f}"
-            )
+            if pl_.switched:
+                what = (
+                    f"{pl_.switched} node pairs moved to the global closest point (the "
+                    "NLP tracked another local minimum)"
+                )
+            elif inserted:
+                what = f"{inserted} nodes inserted (N = {pl_.transcription.n_nodes})"
+            else:
+                what = f"node margins raised to at most {margin.max():.4f}"
             log(
                 f"  dense check: min clearance {dense_min:.6f} < 1 at {int(np.sum(bad))} "
                 f"samples; {what}; re-solving"

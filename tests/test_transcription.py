@@ -432,3 +432,38 @@ def test_closest_point_repair_puts_points_on_the_surface_with_least_squares_mult
         )
         lam = -(n @ gf) / (gf @ gf)
         np.testing.assert_allclose(L2[i, j], max(lam, 1e-3), rtol=1e-10)
+
+
+def test_extra_contact_column_repeats_its_obstacles_rows():
+    """``contacts=[0, ..., M-1, j]`` adds a second closest point on obstacle j: with the
+    same auxiliaries as column j its collision rows equal column j's; with other
+    auxiliaries they change and the rest does not. Bad ``contacts`` are rejected."""
+    sc = load_scenario("spheres-ellipsoids")
+    tr = Transcription(sc, collocation=5, control_points=6, p_min=4)
+    tr2 = Transcription(sc, collocation=5, control_points=6, p_min=4, contacts=[0, 1, 2, 1])
+    N, M = tr.n_nodes, tr.n_obs
+    assert tr2.n_obs == M + 1 and tr2.layout.n == tr.layout.n + 4 * N
+    rng = np.random.default_rng(8)
+    x = _random_x(tr, rng, scale=0.2)
+    u = tr.unpack(x)
+    g = tr.guess_from_x(x)
+    V, L = np.asarray(u["v"]), np.asarray(u["lam"])
+    x2 = tr2.pack(g, np.concatenate([V, V[:, 1:2]], 1), np.concatenate([L, L[:, 1:2]], 1), u["s"])
+    prm, prm2 = tr.default_params(p=6.0), tr2.default_params(p=6.0)
+    ce, ci = (np.asarray(a) for a in (tr.nlp.c_eq(x, prm), tr.nlp.c_in(x, prm)))
+    ce2, ci2 = (np.asarray(a) for a in (tr2.nlp.c_eq(x2, prm2), tr2.nlp.c_in(x2, prm2)))
+    k = tr.n_col_ineq
+    col, col2 = ce[2 * N :].reshape(N, M, 4), ce2[2 * N :].reshape(N, M + 1, 4)
+    np.testing.assert_array_equal(ce2[: 2 * N], ce[: 2 * N])
+    np.testing.assert_array_equal(col2[:, :M], col)
+    np.testing.assert_array_equal(col2[:, M], col[:, 1])
+    cin, cin2 = ci[: N * M * k].reshape(N, M, k), ci2[: N * (M + 1) * k].reshape(N, M + 1, k)
+    np.testing.assert_array_equal(cin2[:, M], cin[:, 1])
+    W = np.concatenate([V, rng.standard_normal((N, 1, 3))], 1)
+    x3 = tr2.pack(g, W, np.concatenate([L, L[:, 1:2]], 1), u["s"])
+    col3 = np.asarray(tr2.nlp.c_eq(x3, prm2))[2 * N :].reshape(N, M + 1, 4)
+    np.testing.assert_array_equal(col3[:, :M], col)
+    assert np.max(np.abs(col3[1:-1, M] - col[1:-1, 1])) > 1e-3
+    for bad in ([0, 1], [1, 0, 2], [0, 1, 2, 3], [0.0, 1.0, 2.0]):
+        with pytest.raises(ValueError, match="contacts"):
+            Transcription(sc, collocation=5, control_points=6, p_min=4, contacts=bad)

@@ -203,6 +203,11 @@ class Transcription:
             body over the stages, i.e. at ``p_min``.
         nodes: explicit collocation times (strictly increasing, 0 ... 1), e.g. after
             nodes were inserted where the dense check failed (default: uniform).
+        contacts: the obstacle of each collision column: ``0 ... M - 1`` then extra
+            columns, each a second closest point (with its own auxiliaries and rows)
+            on an obstacle that a bendable robot touches in two places (default one
+            column per obstacle). Per-pair arrays (margins, ``active``, ``v``) are
+            (N, len(contacts)).
 
     Attributes:
         nlp: the :class:`lpjax.solvers.nlp.NLP` (``f, c_eq, c_in`` take ``(x, params)``).
@@ -223,6 +228,7 @@ class Transcription:
         constraint_form: str | None = None,
         p_min: float | None = None,
         nodes: Any = None,
+        contacts: Any = None,
     ) -> None:
         pl = scenario.planner
         self.scenario = scenario
@@ -251,9 +257,26 @@ class Transcription:
             )
         rob = scenario.robot
         self.bendable = rob.bendable
-        self.n_obs = len(scenario.obstacles)
-        if self.n_obs == 0:
+        n_real = len(scenario.obstacles)
+        if n_real == 0:
             raise ValueError("scenario: the planner needs at least one obstacle")
+        # Contact columns: one per obstacle, then extra ones (a second closest point of
+        # the same obstacle, for a non-convex robot touching it in two places).
+        self.contacts = np.arange(n_real)
+        if contacts is not None:
+            c = np.asarray(contacts).reshape(-1)
+            if (
+                c.dtype.kind not in "iu"
+                or c.size < n_real
+                or np.any(c[:n_real] != np.arange(n_real))
+                or np.any((c < 0) | (c >= n_real))
+            ):
+                raise ValueError(
+                    f"contacts: expected the obstacle indices 0 ... {n_real - 1} in order, "
+                    f"then any extra ones in that range, got {c.tolist()}"
+                )
+            self.contacts = c.astype(np.int64)
+        self.n_obs = int(self.contacts.size)  # collision columns (pairs per node)
         cost = scenario.cost
         self.time_weight = float(getattr(cost, "time_weight", 0.0))
         self.time_variable = (self.bendable and cost.curvature_weight > 0) or self.time_weight > 0
@@ -343,6 +366,7 @@ class Transcription:
                     quaternion=np.asarray(pose.quaternion),
                 )
             )
+        self._obs = [self._obs[j] for j in self.contacts]
         self.n_col_ineq = self._collision_ineq_count()
         self.nlp = self._build_nlp()
 
