@@ -1164,15 +1164,7 @@ class Planner:
         g = tr.guess_from_x(x)
         u = tr.unpack(np.asarray(x))
         nodes = np.unique(np.concatenate([t, new_tau]))
-        tr2 = Transcription(
-            self.scenario,
-            control_points=tr.n_ctrl,
-            degree=tr.degree,
-            constraint_form=tr.form,
-            p_min=self.schedule[0],
-            nodes=nodes,
-            contacts=tr.contacts,
-        )
+        tr2 = self._rebuilt(nodes, tr.contacts)
         p = self.schedule[-1]
         old = np.searchsorted(nodes, t)  # where the old nodes went
         fresh = np.setdiff1d(np.arange(nodes.size), old)
@@ -1231,21 +1223,26 @@ class Planner:
             if L is not None:
                 L = np.concatenate([L, Lg[:, new_cols]], axis=1)
             margin = np.concatenate([margin, margin[:, new_cols]], axis=1)
-            tr = Transcription(
-                self.scenario,
-                control_points=tr.n_ctrl,
-                degree=tr.degree,
-                constraint_form=tr.form,
-                p_min=self.schedule[0],
-                nodes=tr.tau,
-                contacts=contacts,
-            )
+            tr = self._rebuilt(tr.tau, contacts)
             self.transcription = tr
             self.compiled = None
             self.active = None  # re-chosen by prepare_stage for the new columns
         s_nodes = np.asarray(u["s"]) if tr.time_variable else None
         x2 = tr.pack(g, V, L if tr.layout.has_lambda else None, s=s_nodes)
         return x2, margin, 0, None
+
+    def _rebuilt(self, nodes: np.ndarray, contacts: Any) -> Transcription:
+        """The current transcription's NLP with other nodes or contact columns."""
+        tr = self.transcription
+        return Transcription(
+            self.scenario,
+            control_points=tr.n_ctrl,
+            degree=tr.degree,
+            constraint_form=tr.form,
+            p_min=self.schedule[0],
+            nodes=nodes,
+            contacts=contacts,
+        )
 
     def real_obstacle_columns(self, values: np.ndarray) -> np.ndarray:
         """(N, M) column indices: per node and real obstacle, the one of its contact
