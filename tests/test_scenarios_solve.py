@@ -44,7 +44,12 @@ SCENARIOS = [
             "SQP's exact steps (12 iterations) and the p = 14 stage with the projection of the "
             "tracked closest points (39-46 iterations), so every stage solves; the dense check "
             "then finds 0.9816 between nodes and the re-solve with 13 inserted nodes starts "
-            "1.4-1.7 infeasible at ~45 s an iteration"
+            "1.4-1.7 infeasible at ~45 s an iteration. 2026-12-22: those 13 insertions came "
+            "from 35 unconverged but clear samples (now certified by clearance_lower_bound) "
+            "and the 0.9816 was a node whose tracked closest point was the wrong local "
+            "minimum of the concave face (now a second contact column); the dense minimum "
+            "went 0.9816 -> 0.9861 -> 0.9957, then the re-solve with 4 inserted nodes "
+            "started at KKT error 2.4 and hit the time limit inside its first QP"
         ),
     ),
 ]
