@@ -521,6 +521,7 @@ def test_clearance_memo_serves_only_identical_requests(monkeypatch):
         return {
             "value": np.full((k, 1), 2.0 + p),
             "converged": np.ones((k, 1), bool),
+            "lower": np.full((k, 1), 2.0 + p),
             "point": np.zeros((k, 1, 3)),
             "multiplier": np.ones((k, 1)),
             "samples": {"position": np.zeros((k, 3))},
