@@ -1110,10 +1110,12 @@ class Planner:
         """React to a failed dense check; returns ``(x, margin, nodes inserted, y)``.
 
         First, branches: where a node's own clearance is below 1 and below the value
-        at the closest point the NLP tracks for that pair (:meth:`_branch_mismatch`),
-        those pairs get the clearance solver's closest points and nothing else
-        changes (``self.switched`` counts them); the re-solve then keeps the part of
-        the body clear that actually touches. Otherwise:
+        at every closest point the NLP tracks for that obstacle
+        (:meth:`_branch_mismatch`), the obstacle gets a second contact column started
+        at the clearance solver's points, or its existing second column is moved
+        there at those nodes (:meth:`_add_contacts`; ``self.switched`` counts the
+        pairs), and nothing else changes: the re-solve then keeps both parts of the
+        body clear. Otherwise:
 
         In every interval between nodes with an unsafe sample: if the deficit
         ``1 - clearance`` exceeds ``INSERT_DEFICIT`` (or a clearance solve did not

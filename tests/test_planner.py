@@ -544,3 +544,75 @@ def test_clearance_memo_serves_only_identical_requests(monkeypatch):
     pl.transcription = copy.copy(pl.transcription)  # e.g. rebuilt by a node insertion
     pl.clearance_at(moved, tau[:-1], 8.0)
     assert len(calls) == 5
+
+
+def test_a_node_touching_with_another_part_gets_a_second_contact_column(monkeypatch):
+    """Planner.refine's branch rule: where a node's clearance is below 1 and below the
+    value at the closest point the NLP tracks, that obstacle gets a second contact
+    column (the tracked points kept, the clearance solver's points added); a second
+    miss moves that column instead of adding a third, and the reported collocation
+    column per obstacle is the one with the lower value. (The points here are made
+    up: the rule is checked, not a plan.)"""
+    pl = Planner(load_scenario("paper-rigid"))
+    tr = pl.transcription
+    N = tr.n_nodes
+    g = tr.straight_line()
+    V = np.zeros((N, 1, 3))  # robot centres: tracked value N_o(centre), below 1 inside
+    x = tr.pack(g, V, np.ones((N, 1)))
+    p = pl.schedule[-1]
+    tracked = pl.tracked_values(x, p)
+    assert tracked.shape == (N, 1)
+    dense_tau = pl.dense_tau()
+    at = np.searchsorted(dense_tau, tr.tau)
+    val = np.full((dense_tau.size, 1), 2.0)
+    miss = (tracked[:, 0] < 0.99) & (tr.end_mask[:, 0] > 0)
+    assert 0 < miss.sum() < N - 2
+    val[at[miss], 0] = tracked[miss, 0] - 0.01
+    conv = np.ones_like(val, dtype=bool)
+    global_point = np.array([0.0, 0.0, 1.0])
+
+    def fake(guess, tau, p, iterations):
+        k = np.asarray(tau).size
+        return {
+            "value": np.full((k, pl.transcription.n_obs), 2.0),
+            "converged": np.ones((k, pl.transcription.n_obs), bool),
+            "lower": np.full((k, pl.transcription.n_obs), 2.0),
+            "point": np.broadcast_to(global_point, (k, pl.transcription.n_obs, 3)).copy(),
+            "multiplier": np.full((k, pl.transcription.n_obs), 0.5),
+            "samples": {},
+        }
+
+    monkeypatch.setattr(pl, "_timed_clearance", fake)
+    monkeypatch.setattr(
+        "lpjax.planner.closest_points",
+        lambda tr_, g_, p_, cl: (np.asarray(cl["point"]), np.asarray(cl["multiplier"])),
+    )
+    margin = np.full((N, 1), 0.01)
+    x2, m2, inserted, y2 = pl.refine(x, margin, dense_tau, val, conv, y=object())
+    tr2 = pl.transcription
+    assert inserted == 0 and y2 is None and pl.switched == int(miss.sum())
+    assert list(tr2.contacts) == [0, 0] and tr2.n_nodes == N and pl.compiled is None
+    u2 = tr2.unpack(x2)
+    np.testing.assert_array_equal(np.asarray(u2["v"])[:, 0], V[:, 0])
+    np.testing.assert_array_equal(np.asarray(u2["v"])[:, 1], np.tile(global_point, (N, 1)))
+    np.testing.assert_array_equal(m2, np.concatenate([margin, margin], 1))
+    # the path is kept
+    np.testing.assert_array_equal(tr2.guess_from_x(x2).position, g.position)
+    # per obstacle, the column with the lower value is reported
+    lv = np.stack([np.ones(N), np.where(miss, 0.5, 2.0)], 1)
+    np.testing.assert_array_equal(pl.real_obstacle_columns(lv)[:, 0], np.where(miss, 1, 0))
+    # a second miss (both columns above the node's clearance) moves column 1, no third
+    t2 = pl.tracked_values(x2, p)
+    val2 = np.full((dense_tau.size, 2), 2.0)
+    k = int(np.nonzero(miss)[0][0])
+    val2[at[k]] = t2[k].min() - 0.01
+    global_point = np.array([0.0, 1.0, 0.0])  # the clearance solver's point moved
+    x3, _, _, _ = pl.refine(x2, m2, dense_tau, val2, np.ones_like(val2, bool))
+    assert list(pl.transcription.contacts) == [0, 0] and pl.switched == 1
+    v3 = np.asarray(pl.transcription.unpack(x3)["v"])
+    np.testing.assert_array_equal(v3[k, 1], global_point)
+    np.testing.assert_array_equal(np.delete(v3, k, 0), np.delete(np.asarray(u2["v"]), k, 0))
+    np.testing.assert_array_equal(v3[:, 0], V[:, 0])
+    # nothing below the tracked values: no change
+    x4, _, _, _ = pl.refine(x3, m2, dense_tau, np.full_like(val2, 2.0), np.ones_like(val2, bool))
+    assert pl.switched == 0
