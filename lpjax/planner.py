@@ -1181,7 +1181,12 @@ class Planner:
             m2[i] = np.maximum(m2[i - 1], m2[min(i + 1, nodes.size - 1)])
         s_nodes = None
         if tr.time_variable:
+            # The rate bounds held at the old nodes only: between them the rates of the
+            # same path exceed the interpolated time scale (curved-passage: omega by up
+            # to 46% of its bound). A new node gets the time scale its rates require.
             s_nodes = np.interp(nodes, t, np.asarray(u["s"]))
+            need = tr2.required_time_scale(tr2.sample(g, nodes))
+            s_nodes[fresh] = np.maximum(s_nodes[fresh], need[fresh])
         x2 = tr2.pack(g, V, L if tr2.layout.has_lambda else None, s=s_nodes)
         y2 = None if y is None else _carry_multipliers(tr, tr2, old, y)
         self.transcription = tr2

@@ -616,3 +616,50 @@ def test_a_node_touching_with_another_part_gets_a_second_contact_column(monkeypa
     # nothing below the tracked values: no change
     x4, _, _, _ = pl.refine(x3, m2, dense_tau, np.full_like(val2, 2.0), np.ones_like(val2, bool))
     assert pl.switched == 0
+
+
+def test_an_inserted_node_gets_the_time_scale_its_rates_require(monkeypatch):
+    """Node insertion keeps the path; the new node's dt/dtau is the larger of the
+    interpolated one and what the rate bounds need there (they held at the old nodes
+    only), so its control-bound rows start feasible."""
+    pl = Planner(load_scenario("paper-bendable"))
+    tr = pl.transcription
+    assert tr.time_variable
+    N, M = tr.n_nodes, tr.n_obs
+    g = tr.straight_line()
+    x = tr.pack(g, np.zeros((N, M, 3)), np.ones((N, M)), s=np.full(N, 1e-3))  # too fast
+    dense_tau = pl.dense_tau()
+    val = np.full((dense_tau.size, M), 2.0)
+    k = N // 2
+    inside = np.nonzero((dense_tau > tr.tau[k]) & (dense_tau < tr.tau[k + 1]))[0]
+    worst = inside[len(inside) // 2]
+    val[worst, 0] = 0.9  # deficit 0.1 > INSERT_DEFICIT: a node goes there
+
+    def fake(guess, tau, p, iterations):
+        n = np.asarray(tau).size
+        return {
+            "value": np.full((n, M), 2.0),
+            "converged": np.ones((n, M), bool),
+            "lower": np.full((n, M), 2.0),
+            "point": np.zeros((n, M, 3)),
+            "multiplier": np.ones((n, M)),
+            "samples": {},
+        }
+
+    monkeypatch.setattr(pl, "_timed_clearance", fake)
+    monkeypatch.setattr(
+        "lpjax.planner.closest_points",
+        lambda tr_, g_, p_, cl: (np.asarray(cl["point"]), np.asarray(cl["multiplier"])),
+    )
+    x2, _, inserted, _ = pl.refine(
+        x, np.zeros((N, M)), dense_tau, val, np.ones_like(val, dtype=bool)
+    )
+    tr2 = pl.transcription
+    assert inserted == 1 and tr2.n_nodes == N + 1
+    new = int(np.searchsorted(tr2.tau, dense_tau[worst]))
+    assert tr2.tau[new] == dense_tau[worst]
+    s2 = np.asarray(tr2.unpack(x2)["s"])
+    need = tr2.required_time_scale(tr2.sample(tr2.guess_from_x(x2), tr2.tau))
+    assert need[new] > 1e-3  # the interpolated 1e-3 would violate the bounds
+    assert s2[new] == need[new]
+    np.testing.assert_array_equal(np.delete(s2, new), np.full(N, 1e-3))  # old nodes kept
