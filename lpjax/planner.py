@@ -1079,6 +1079,11 @@ class Planner:
         pr = min(p, self.scenario.robot.shape.p)
         vals, conv, pts, lam, low = [], [], [], [], []
         for j in range(tr.n_obs):
+            first = int(tr.contacts[j])
+            if first != j:  # a second contact column of obstacle `first`: same clearance
+                for lst in (vals, conv, pts, lam, low):
+                    lst.append(lst[first])
+                continue
             obs, opose = tr.obstacle(j, jnp.asarray(min(p, tr._obs[j]["p"])))
             robot = tr.robot_shape(kap if tr.bendable else 0.0, jnp.asarray(pr))
             rpose = build(Pose, position=pos, quaternion=quat)

@@ -663,3 +663,17 @@ def test_an_inserted_node_gets_the_time_scale_its_rates_require(monkeypatch):
     assert need[new] > 1e-3  # the interpolated 1e-3 would violate the bounds
     assert s2[new] == need[new]
     np.testing.assert_array_equal(np.delete(s2, new), np.full(N, 1e-3))  # old nodes kept
+
+
+def test_a_second_contact_column_shares_its_obstacles_dense_clearance():
+    """clearance_at solves each obstacle once: a second contact column reports the same
+    arrays as its obstacle's first column (the real solver, not a fake)."""
+    pl = Planner(load_scenario("spheres-ellipsoids"))
+    pl.transcription = pl._rebuilt(pl.transcription.tau, [0, 1, 2, 1])
+    g = pl.transcription.straight_line()
+    tau = pl.transcription.tau
+    cl = pl.clearance_at(g, tau, pl.schedule[0])
+    assert cl["value"].shape == (tau.size, 4)
+    for key in ("value", "converged", "lower", "point", "multiplier", "certified"):
+        np.testing.assert_array_equal(cl[key][:, 3], cl[key][:, 1])
+    assert not np.array_equal(cl["value"][:, 1], cl["value"][:, 2])

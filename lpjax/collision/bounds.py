@@ -193,7 +193,8 @@ def clearance_lower_bound(
     bent = isinstance(robot, BentCuboid)
     if int(pieces) < 1:
         raise ValueError(f"pieces: expected a positive integer, got {pieces!r}")
-    batch, leaves = _leaves(robot, robot_pose, obstacle, obstacle_pose)
+    pair_batch, leaves = _leaves(robot, robot_pose, obstacle, obstacle_pose)
+    batch = pair_batch
     pt = jnp.zeros(3) if point is None else jnp.asarray(point, jnp.float64)
     if pt.ndim < 1 or pt.shape[-1] != 3:
         raise ValueError(f"point: expected shape (..., 3), got {tuple(pt.shape)}")
@@ -205,9 +206,9 @@ def clearance_lower_bound(
             f"pairs' batch shape {batch}"
         ) from None
     n = int(np.prod(batch)) if batch else 1
+    cores = [x.shape[len(pair_batch) :] for x in leaves]  # as _leaves broadcast them
     flat = [
-        jnp.broadcast_to(x, batch + x.shape[x.ndim - k :]).reshape((n,) + x.shape[x.ndim - k :])
-        for x, k in zip(leaves, (1, 0, 0, 1, 1, 1, 0, 1, 1), strict=True)
+        jnp.broadcast_to(x, batch + c).reshape((n,) + c) for x, c in zip(leaves, cores, strict=True)
     ]
     pts = jnp.broadcast_to(pt, batch + (3,)).reshape(n, 3)
     out = _bound_flat(tuple(flat), pts, bent=bent, pieces=int(pieces))
