@@ -32,6 +32,7 @@ from matplotlib.figure import Figure
 from . import io as _io
 from .geometry import BentCuboid, Cuboid
 from .geometry.shapes import max_valid_curvature
+from .trajectory.transcription import usable_curvature_range
 
 START_COLOR = "#1f4fd8"
 GOAL_COLOR = "#1e9e3a"
@@ -655,12 +656,16 @@ def _side_view(normals: list[np.ndarray], path: np.ndarray) -> tuple[float | Non
     return min(elev, 60.0), float(np.degrees(np.arctan2(d[1], d[0])))
 
 
-def _curvature_limits(sc: Any) -> tuple[float, float] | None:
+def _curvature_limits(result: Any) -> tuple[float, float] | None:
+    """The curvature bounds the planner enforced: the file's bounds intersected with
+    the valid range at the smallest p the result was solved at (its stages)."""
+    sc = result.scenario
     if sc.robot.shape.kind != "bent_cuboid":
         return None
-    kmax = max_valid_curvature(sc.robot.shape.effective_half_lengths())
-    lo, hi = sc.robot.curvature_bounds
-    return max(lo, -kmax), min(hi, kmax)
+    ps = [float(s["p"]) for s in (getattr(result, "stages", None) or []) if "p" in s]
+    p_lo = min(ps + [float(sc.robot.shape.p)])
+    lo, hi, _, _ = usable_curvature_range(sc.robot, p_lo)
+    return lo, hi
 
 
 def plot_controls(result: Any, *, path: str | os.PathLike[str] | None = None) -> Figure:
@@ -681,7 +686,7 @@ def plot_controls(result: Any, *, path: str | os.PathLike[str] | None = None) ->
         panels.append(
             (f"$\\omega_{i + 1}$", None if omega is None else omega[:, i], tuple(sc.bounds.omega))
         )
-    klim = _curvature_limits(sc)
+    klim = _curvature_limits(result)
     if klim is not None:
         panels.append(("curvature $\\kappa$", _np(traj.curvature), klim))
     n_panels = len(panels) + 1
@@ -697,6 +702,11 @@ def plot_controls(result: Any, *, path: str | os.PathLike[str] | None = None) ->
         if lim is not None:
             for b in lim:
                 ax.axhline(b, color="0.4", ls="--", lw=0.9)
+            lo, hi = min(lim), max(lim)
+            if y is not None and np.all(np.isfinite(y)):
+                lo, hi = min(lo, float(np.min(y))), max(hi, float(np.max(y)))
+            pad = 0.08 * (hi - lo) if hi > lo else 1.0
+            ax.set_ylim(lo - pad, hi + pad)  # the bounds inside the frame, not on it
         ax.set_title(label, fontsize=10)
         ax.set_xlabel("t")
         ax.grid(alpha=0.3)

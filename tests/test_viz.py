@@ -261,8 +261,14 @@ def test_controls_panels_and_bounds(tmp_path):
     sc = r.scenario
     assert hlines(fig.axes[0]) == pytest.approx(sorted(sc.bounds.speed))
     assert hlines(fig.axes[1]) == pytest.approx(sorted(sc.bounds.omega))
-    kmax = np.pi / (5.0 * 3 ** (1 / 20))  # valid range of the enclosing (5,1,1) model at p = 20
+    # the bound the planner enforced: 0.98 x the valid range pi / sigma_1 of the
+    # enclosing (5,1,1) model at the smallest p solved at (no stages: the file's p = 20)
+    kmax = 0.98 * np.pi / (5.0 * 3 ** (1 / 20))
     assert hlines(fig.axes[4]) == pytest.approx([-kmax, kmax])
+    r.stages = [{"p": 9.0, "status": "solved"}, {"p": 20.0, "status": "solved"}]
+    k9 = 0.98 * np.pi / (5.0 * 3 ** (1 / 9))  # the ladder started at p = 9: tighter
+    staged = viz.plot_controls(r)
+    assert hlines(staged.axes[4]) == pytest.approx([-k9, k9])
     np.testing.assert_allclose(fig.axes[4].lines[0].get_ydata(), r.trajectory.curvature)
     np.testing.assert_allclose(
         fig.axes[5].lines[0].get_ydata(), r.collocation.clearance.min(axis=1)

@@ -189,6 +189,21 @@ def _shape_scale(model: str, exact: bool, p: float) -> float:
     return 3.0 ** (1.0 / p) if (model == "enclosing" and not exact) else 1.0
 
 
+def usable_curvature_range(robot: Any, p_min: float) -> tuple[float, float, float, np.ndarray]:
+    """The curvature range the planner enforces for a bendable robot spec.
+
+    The file's ``curvature_bounds`` intersected with ``CURVATURE_VALID_FRACTION`` x
+    the valid range ``|kappa| < kv`` of the bent body at the smallest ``p`` of the
+    continuation (the enclosing model is largest there, so its limit is tightest;
+    DESIGN.md item 7). Returns ``(lo, hi, kv, half_lengths_at_p_min)``.
+    """
+    hl_eff = np.asarray(robot.shape.half_lengths) * _shape_scale(robot.shape.model, False, p_min)
+    kv = max_valid_curvature(hl_eff)
+    lo, hi = (float(b) for b in robot.curvature_bounds)
+    k = CURVATURE_VALID_FRACTION * kv
+    return max(lo, -k), min(hi, k), float(kv), hl_eff
+
+
 class Transcription:
     """The planning NLP of a scenario (see the module docstring for the mathematics).
 
@@ -329,10 +344,9 @@ class Transcription:
         self.kappa_bound: tuple[float, float] | None = None
         if self.bendable:
             p_lo = float(rob.shape.p if p_min is None else min(p_min, rob.shape.p))
-            hl_eff = np.asarray(rob.shape.half_lengths) * _shape_scale(rob.shape.model, False, p_lo)
-            kv = CURVATURE_VALID_FRACTION * max_valid_curvature(hl_eff)
+            klo, khi, kv, hl_eff = usable_curvature_range(rob, p_lo)
+            kv *= CURVATURE_VALID_FRACTION
             lo, hi = (float(b) for b in rob.curvature_bounds)
-            klo, khi = max(lo, -kv), min(hi, kv)
             if klo > min(self.k_start, self.k_goal) or khi < max(self.k_start, self.k_goal):
                 raise ValueError(
                     f"robot.curvature_start/goal ({self.k_start}, {self.k_goal}) lie outside "
