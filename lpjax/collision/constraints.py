@@ -322,7 +322,7 @@ def multiplier_residuals(
         (10,) (bent), ordered ``sign, safety, corners``.
     """
     _check_single(robot, robot_pose, obstacle, obstacle_pose, v, lam, margin)
-    return _multiplier_kernel(robot, robot_pose, obstacle, obstacle_pose, v, lam, margin)
+    return _multiplier_jit(robot, robot_pose, obstacle, obstacle_pose, v, lam, margin)
 
 
 def paper_residuals(
@@ -364,7 +364,26 @@ def paper_residuals(
         :class:`SafetyResiduals`.
     """
     _check_single(robot, robot_pose, obstacle, obstacle_pose, v, None, margin)
-    return _paper_kernel(robot, robot_pose, obstacle, obstacle_pose, v, margin)
+    return _paper_jit(robot, robot_pose, obstacle, obstacle_pose, v, margin)
+
+
+def _compiled(kernel):
+    """``kernel`` run as one compiled program when called on concrete arrays (an eager
+    call of a bent kernel would dispatch, and the first time compile, hundreds of
+    primitives one by one); inlined, as before, under an outer transformation (the
+    planner's jitted, vmapped NLP functions), so those programs do not change."""
+    jitted = jax.jit(kernel)
+
+    def run(*args):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
+            return kernel(*args)
+        return jitted(*args)
+
+    return run
+
+
+_multiplier_jit = _compiled(_multiplier_kernel)
+_paper_jit = _compiled(_paper_kernel)
 
 
 # ----------------------------------------------------------------------------- batching
@@ -479,7 +498,10 @@ def residuals_grid(
     return _residuals_grid(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin)
 
 
+@partial(jax.jit, static_argnums=0)
 def _residuals_grid(form, robot, robot_poses, obstacles, obstacle_poses, v, lam, margin):
+    # jitted: one compiled program per shape, where an eager vmap of the kernel would
+    # dispatch (and, the first time, compile) each of its primitives separately
     v = jnp.asarray(v, jnp.float64)
     lam = jnp.zeros(v.shape[:2]) if lam is None else jnp.asarray(lam, jnp.float64)
     margin = jnp.asarray(margin, jnp.float64)
