@@ -672,7 +672,8 @@ def plot_controls(result: Any, *, path: str | os.PathLike[str] | None = None) ->
     """Controls over time with their bounds (paper Figure 5c / 6c), and the clearance.
 
     Panels: speed u, body rates omega_1..3, curvature kappa (bendable robots; the
-    dashed bounds are the file's bounds intersected with the valid range), and
+    dashed bounds are the ones the planner enforced: the file's bounds intersected
+    with 0.98 x the valid range at the smallest p solved at), and
     the minimum clearance over the obstacles at the collocation points (must stay
     above 1).
     """
