@@ -35,10 +35,10 @@ format: $(STAMP_TEST)
 # The default suite excludes tests marked slow (full planner solves, long oracle
 # runs); `make test-slow` runs only those.
 test: lint
-	$(PY) -m pytest -n 2 --dist loadgroup -q -m "not slow" tests
+	$(PY) -m pytest -n 2 -q -m "not slow" tests
 
 test-slow: $(STAMP_TEST)
-	$(PY) -m pytest -n 2 --dist loadgroup -q -m slow tests
+	$(PY) -m pytest -n 2 -q -m slow tests
 
 bench: $(STAMP_TEST)
 	$(PY) -m lpjax.cli bench --out out/bench

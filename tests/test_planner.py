@@ -24,10 +24,6 @@ from lpjax.scenarios import load_scenario
 from lpjax.se3 import quat_to_matrix
 from lpjax.trajectory.initial import PenaltyOptions
 
-# One xdist worker runs this whole module: its module-scoped fixtures (full solves,
-# compiled batches) are then computed once, not once per worker (`--dist loadgroup`).
-pytestmark = pytest.mark.xdist_group("test_planner")
-
 
 @pytest.fixture(scope="module")
 def rigid():

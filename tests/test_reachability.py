@@ -26,11 +26,6 @@ from lpjax.reachability import corridor_path, reachability, robot_ball_radius
 from lpjax.scenarios import load_scenario
 from lpjax.scenarios.loader import builtin_names
 
-# One xdist worker runs this whole module: its module-scoped fixtures (full solves,
-# compiled batches) are then computed once, not once per worker (`--dist loadgroup`).
-pytestmark = pytest.mark.xdist_group("test_reachability")
-
-
 ENCLOSED = Path(__file__).parent / "data" / "goal-enclosed.toml"
 
 

@@ -42,10 +42,6 @@ _spec = importlib.util.spec_from_file_location("lpjax_bench_fuzz", ROOT / "bench
 fuzz = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(fuzz)
 
-# One xdist worker runs this whole module: its module-scoped fixtures (full solves,
-# compiled batches) are then computed once, not once per worker (`--dist loadgroup`).
-pytestmark = pytest.mark.xdist_group("test_reliability")
-
 POSES_PER_FAMILY = 500  # 6 families -> 3000 poses
 SEED = 20260613
 UNCHUNKED = 1 << 20  # chunk_size above the batch: one vmap, no lax.map

@@ -18,10 +18,6 @@ from lpjax.solvers.nlp import _greedy_colouring, compile_nlp
 from lpjax.trajectory.kinematics import body_rates, body_velocity, lateral_axes, slerp
 from lpjax.trajectory.transcription import SplineGuess, Transcription
 
-# One xdist worker runs this whole module: its module-scoped fixtures (full solves,
-# compiled batches) are then computed once, not once per worker (`--dist loadgroup`).
-pytestmark = pytest.mark.xdist_group("test_transcription")
-
 
 def _random_x(tr, rng, scale=0.05):
     """A point near the straight line with plausible auxiliaries (no solve needed)."""
