@@ -345,14 +345,13 @@ class Transcription:
         if self.bendable:
             p_lo = float(rob.shape.p if p_min is None else min(p_min, rob.shape.p))
             klo, khi, kv, hl_eff = usable_curvature_range(rob, p_lo)
-            kv *= CURVATURE_VALID_FRACTION
             lo, hi = (float(b) for b in rob.curvature_bounds)
             if klo > min(self.k_start, self.k_goal) or khi < max(self.k_start, self.k_goal):
                 raise ValueError(
                     f"robot.curvature_start/goal ({self.k_start}, {self.k_goal}) lie outside "
                     f"the usable curvature range [{klo:.4g}, {khi:.4g}] (user bounds "
                     f"[{lo}, {hi}] intersected with {CURVATURE_VALID_FRACTION} x the valid "
-                    f"range |kappa| < {kv / CURVATURE_VALID_FRACTION:.4g} of the body at "
+                    f"range |kappa| < {kv:.4g} of the body at "
                     f"p = {p_lo:g}); raise the smallest p of the schedule"
                 )
             self.kappa_bound = (klo, khi)
@@ -360,7 +359,7 @@ class Transcription:
                 self.notes.append(
                     f"curvature bound [{lo:g}, {hi:g}] intersected with the valid range of the "
                     f"bent body (|kappa| <= {CURVATURE_VALID_FRACTION:g} x "
-                    f"{kv / CURVATURE_VALID_FRACTION:.4f}, the validity limit of the "
+                    f"{kv:.4f}, the validity limit of the "
                     f"enclosing body at p = {p_lo:g}, half-lengths "
                     f"({', '.join(f'{float(h):.4f}' for h in hl_eff)})): "
                     f"[{klo:.4f}, {khi:.4f}] (DESIGN.md item 7)"
