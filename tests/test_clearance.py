@@ -359,28 +359,34 @@ def test_chunking_and_jit_without_recompilation():
     assert run._cache_size() == before
 
 
-def test_eager_batches_above_a_chunk_share_one_compiled_program():
-    """Eager batches of several chunks run chunk by chunk through the program of one
-    chunk: three batch sizes (3, 6 and 8 chunks after padding) compile at most that one
-    program, and give the bits of the pairs evaluated in a batch of their own."""
-    from lpjax.collision.clearance import _clearance_flat
+def test_eager_batches_of_every_size_share_one_compiled_program():
+    """Every eager batch, below or above a chunk, runs through the one program of one
+    chunk (computing only the tiles that hold pairs): five batch sizes (1 pair to 8
+    chunks) compile at most that one program, none of them the traced one, and give
+    the bits of the pairs evaluated in a batch of their own with another chunk size
+    (another program)."""
+    from lpjax.collision.clearance import _clearance_eager, _clearance_flat
 
     robot = lpjax.Cuboid((2.0, 1.0, 1.0), 20.0)
     obstacle = lpjax.Cuboid(OBSTACLE_HL, 20.0)
     _, pos, quat = random_poses(1000, seed=9)
-    before = _clearance_flat._cache_size()
+    before = _clearance_eager._cache_size()
+    before_traced = _clearance_flat._cache_size()
     runs = {}
-    for n in (300, 700, 1000):  # chunk_size=128: 2 tiles of 64 per call
+    for n in (1, 50, 300, 700, 1000):  # chunk_size=128: 2 tiles of 64 per call
         runs[n] = clearance(
             robot, lpjax.Pose(pos[:n], quat[:n]), obstacle, lpjax.Pose(np.zeros(3)), chunk_size=128
         )
-    assert _clearance_flat._cache_size() - before <= 1
+    assert _clearance_eager._cache_size() - before <= 1
+    assert _clearance_flat._cache_size() == before_traced
     alone = clearance(
         robot, lpjax.Pose(pos[650:700], quat[650:700]), obstacle, lpjax.Pose(np.zeros(3))
     )
     for n in (700, 1000):
         got = np.asarray(runs[n].value)[650:700]
         assert got.tobytes() == np.asarray(alone.value).tobytes()
+    assert np.asarray(runs[50].value).tobytes() == np.asarray(runs[1000].value)[:50].tobytes()
+    assert np.asarray(runs[1].value).tobytes() == np.asarray(runs[300].value)[:1].tobytes()
     assert isinstance(runs[300].value, jax.Array) and runs[300].value.shape == (300,)
 
 
@@ -430,11 +436,30 @@ def test_sharded_batch_is_split_across_devices():
         assert value.sharding.spec == PartitionSpec("pairs"), value.sharding
         half = tiles * C.TILE["regular"] // 2
         assert [s.data.shape[0] for s in value.addressable_shards] == [half, half]
+        # the eager program too, on one chunk per device: the pairs fill the first k
+        # tiles of each lane (kp pairs), only those are computed
+        chunk = C.DEFAULT_CHUNK_SIZE
+        k = -(-n // (2 * C.TILE["regular"]))
+        kp = k * C.TILE["regular"]
+        full = []
+        for x in leaves:
+            x = np.asarray(x).reshape((n,) + x.shape[1:])
+            x = np.concatenate([x, np.repeat(x[:1], 2 * kp - n, 0)]).reshape((2, kp) + x.shape[1:])
+            x = np.concatenate([x, np.repeat(x[:, :1], chunk - kp, 1)], 1)
+            full.append(jax.device_put(x.reshape((2 * chunk,) + x.shape[2:]), sh))
+        ev = C._clearance_eager(
+            tuple(full), jnp.asarray(k, jnp.int32), bent=False, iters=10, pieces=1, starts=1,
+            lanes=2,
+        )[0]
+        assert ev.sharding.spec == PartitionSpec("pairs"), ev.sharding
+        assert [s.data.shape[0] for s in ev.addressable_shards] == [chunk, chunk]
         def run(p, q):
             return C.clearance(robot, lpjax.Pose(p, q), obstacle, op).value
         jitted = np.asarray(jax.jit(run)(jax.device_put(pos, sh), jax.device_put(quat, sh)))
         eager = np.asarray(run(pos, quat))
-        np.testing.assert_array_equal(np.asarray(value)[:n], eager)
+        ev = np.asarray(ev).reshape(2, chunk)[:, :kp].reshape(-1)[:n]
+        np.testing.assert_array_equal(ev, eager)
+        np.testing.assert_allclose(np.asarray(value)[:n], eager, rtol=1e-12, atol=1e-14)
         # a user's own jit compiles the kernel in another context: last bits only
         np.testing.assert_allclose(jitted, eager, rtol=1e-12, atol=1e-14)
         print(json.dumps(eager.tolist()))
@@ -500,19 +525,19 @@ def test_every_iteration_count_runs_one_compiled_program():
     """``iterations`` is traced: the planner's retry with more Newton steps (and any
     user's choice) reuses the program of the default count, and still changes the
     result (fewer steps: a larger residual on a slow pair)."""
-    from lpjax.collision.clearance import _clearance_flat
+    from lpjax.collision.clearance import _clearance_eager
     from lpjax.geometry import Cuboid
     from lpjax.se3 import Pose
 
     rng = np.random.default_rng(5)
     pos = rng.uniform(-3.0, 3.0, (16, 3))
     robot, obstacle = Cuboid((2.0, 1.0, 1.0), 10.0), Cuboid((1.5, 1.0, 0.5), 8.0)
-    before = _clearance_flat._cache_size()
+    before = _clearance_eager._cache_size()
     runs = {
         it: lpjax.clearance(robot, Pose(pos), obstacle, Pose(np.zeros(3)), iterations=it)
         for it in (1, 3, 40)
     }
-    assert _clearance_flat._cache_size() - before <= 1
+    assert _clearance_eager._cache_size() - before <= 1
     assert not np.array_equal(np.asarray(runs[1].value), np.asarray(runs[40].value))
     assert np.all(np.asarray(runs[1].iterations) <= 1)
     assert np.asarray(runs[40].converged).all()

@@ -45,7 +45,7 @@ _spec.loader.exec_module(fuzz)
 
 POSES_PER_FAMILY = 500  # 6 families -> 3000 poses
 SEED = 20260613
-UNCHUNKED = 1 << 20  # chunk_size above the batch: one call, one lax.map over every tile
+UNCHUNKED = 1 << 20  # chunk_size above the batch: one call (of another program), one loop
 
 
 def _concat(samples: list[dict]) -> dict:

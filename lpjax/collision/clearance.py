@@ -53,15 +53,18 @@ every shape parameter (half-lengths, curvature, p).
 
 Batching: every leaf (poses, shape parameters) may carry leading batch axes;
 they are broadcast against each other explicitly (mismatch -> ``ValueError``).
-The pairs are padded (with copies of the first pair, dropped afterwards) to
-at least two whole tiles of :data:`TILE` pairs per lane and processed one tile
-at a time (``lax.map`` over tiles, ``vmap`` inside), so memory is bounded by the
-tile, not the batch. Compilations: a batch of at most one chunk per lane is
-padded to a power of two of tiles (one program per bucket); an eager call with
-more is padded to whole chunks and runs one call per chunk of the same
-program, so every batch size above a chunk shares one compilation. Under a
-transformation (``jit``, ``vmap``, ``grad``) the whole padded batch is one
-program, a ``lax.map`` over all its tiles.
+The pairs are processed one tile of :data:`TILE` pairs at a time (a loop over
+tiles, ``vmap`` inside), so memory is bounded by the tile, not the batch.
+Compilations: an eager call (concrete input) runs one chunk per lane per call of
+*one* compiled program, whatever the batch size: the chunk's pairs fill the first
+tiles of each lane and only those are computed (the loop's trip count is an
+argument), so a batch of 1 pair costs one tile and a batch of 10^6 pairs needs no
+other program (a bent robot's program takes ~20 s to compile on a 2-core CPU, a
+regular one's ~7 s). Under a transformation (``jit``, ``vmap``, ``grad``) the
+pairs are padded (with copies of the first pair, dropped afterwards) to at least
+two tiles per lane, a power of two of tiles up to one chunk and whole chunks
+beyond, and the whole padded batch is one program, a ``lax.map`` over all its
+tiles (differentiable, unlike a loop with a traced trip count).
 
 Devices: there is one lane (an independent loop over tiles) per device of the
 default backend. A batch sharded across devices (``jax.sharding``, e.g. on CPU
@@ -72,22 +75,23 @@ comes back replicated on those devices). XLA:CPU runs one loop on one core, so t
 uses more than one core; ``lpjax check`` sets the device count to the number
 of cores.
 
-Reproducibility: for a given number of devices, every result is
-bit-identical whatever the batch size and ``chunk_size`` (a pair alone, in
-any batch, in any position), converged or not, ``iterations`` included
-(between device counts the compiled kernel differs: last bits, amplified on
-non-converged pairs as follows). XLA's fusion decisions depend on the array
-widths and on whether the kernel sits in a loop body, and another fusion can
-round differently (measured: last-bit differences between vmap widths 64, 128
-and 2048, and between a loop body and top level), which a non-converged Newton
-solve amplifies to ~1e-4 (and which moves ``iterations``, the step where the
-residual crosses the tolerance, on ~0.5 % of pairs). So the kernel is only ever
-compiled for one width (the tile) inside a loop of at least two trips (XLA
-inlines a one-trip loop); ``chunk_size`` only sets the padding of large
-batches (compilation buckets) and, for eager calls, how many pairs one call of
-the compiled program takes. Results under a user's own ``jit``/``vmap`` of
-:func:`clearance` are compiled in another context and may differ in the last
-bits. Same process or a fresh one, same machine: same bits.
+Reproducibility: for a given number of devices, every eager result is
+bit-identical whatever the batch size and ``chunk_size`` (a pair alone, in any
+batch, in any position), converged or not, ``iterations`` included: each tile
+runs the same compiled loop body (between device counts the compiled kernel
+differs: last bits, amplified on non-converged pairs as follows). XLA's fusion
+decisions depend on the array widths and on whether the kernel sits in a loop
+body, and another fusion can round differently (measured: last-bit differences
+between vmap widths 64, 128 and 2048, and between a loop body and top level),
+which a non-converged Newton solve amplifies to ~1e-4 (and which moves
+``iterations``, the step where the residual crosses the tolerance, on ~0.5 % of
+pairs). So the kernel is only ever compiled for one width (the tile) inside a
+loop that XLA cannot inline (a traced trip count eagerly, at least two trips
+under a transformation: XLA inlines a one-trip loop). Results under a
+transformation (a user's own ``jit``/``vmap``/``grad`` of :func:`clearance`) are
+compiled in another program and may differ from the eager ones in the last bits
+(and by more on non-converged pairs). Same process or a fresh one, same machine:
+same bits.
 
 Non-finite input: eager calls raise ``ValueError``. Under ``jax.jit`` (where
 the values are tracers and cannot be checked) a pair with any non-finite pose
@@ -113,8 +117,9 @@ from . import _solver as S
 
 Array = jax.Array
 
-#: Pairs per chunk: batches above it are padded to whole chunks (compilation
-#: buckets, :func:`_num_tiles`). It changes no result and no memory bound.
+#: Pairs per lane in one call of the eager program (:func:`_clearance_eager`), and
+#: the largest bucket of traced calls (:func:`_num_tiles`). It changes no eager
+#: result and no memory bound.
 DEFAULT_CHUNK_SIZE = 1024
 #: Pairs per tile, the one width the kernel is ever compiled for (``lax.map`` over
 #: tiles, ``vmap`` inside), per robot kind: results do not depend on the batch size
@@ -368,6 +373,88 @@ def _clearance_flat(leaves, *, bent, iters, pieces, starts, lanes):
     return tuple(o.reshape((n,) + o.shape[3:]) for o in outs)
 
 
+@functools.partial(jax.jit, static_argnames=("bent", "pieces", "starts", "lanes"))
+def _clearance_eager(leaves, active, *, bent, iters, pieces, starts, lanes):
+    """The program every eager call runs: ``leaves`` hold one chunk per lane
+    (``lanes * m * tile`` pairs, whatever the batch), and only the first ``active``
+    tiles of each lane are computed (``active`` is traced: one compiled program serves
+    every batch size; the outputs of the other tiles are zeros, dropped by the caller).
+
+    A ``fori_loop`` with a traced trip count, so XLA never inlines it (a trip count it
+    cannot see), and the kernel is compiled once, for one tile inside one loop: every
+    tile of every eager call runs the same code. Not differentiable (a loop with a
+    traced trip count has no transpose); differentiated and traced calls go through
+    :func:`_clearance_flat`, which is only ever given tracers."""
+    pair_fn = _pair_fn(bent, pieces, starts)
+
+    def pair(th):
+        return pair_fn(th, iters)
+
+    tile = TILE["bent" if bent else "regular"]
+    n = leaves[0].shape[0]
+    m = n // (tile * lanes)
+    assert m >= 1 and m * tile * lanes == n, (n, tile, lanes)
+
+    def loop(tiles):
+        shapes = jax.eval_shape(jax.vmap(pair), tuple(x[0] for x in tiles))
+        init = tuple(jnp.zeros((m,) + o.shape, o.dtype) for o in shapes)
+
+        def body(i, outs):
+            th = tuple(jax.lax.dynamic_index_in_dim(x, i, keepdims=False) for x in tiles)
+            res = jax.vmap(pair)(th)
+            return tuple(
+                jax.lax.dynamic_update_index_in_dim(o, r, i, 0)
+                for o, r in zip(outs, res, strict=True)
+            )
+
+        return jax.lax.fori_loop(0, active, body, init)
+
+    if lanes == 1:
+        outs = loop(tuple(x.reshape((m, tile) + x.shape[1:]) for x in leaves))
+        return tuple(o.reshape((n,) + o.shape[2:]) for o in outs)
+    tiles = tuple(x.reshape((lanes, m, tile) + x.shape[1:]) for x in leaves)
+    outs = jax.vmap(loop)(tiles)
+    return tuple(o.reshape((n,) + o.shape[3:]) for o in outs)
+
+
+def _eager_chunks(flat: list[Array], n: int, chunk: int, lanes: int, static) -> list[Array]:
+    """Eager batches (module docstring, Batching): ``lanes * chunk`` pairs per call of
+    the one program :func:`_clearance_eager`, each lane computing only the tiles that
+    hold pairs. The pairs of a call fill the first ``k`` tiles of every lane (``k`` as
+    small as they allow), the other tiles carry copies of the first pair and are not
+    computed."""
+    tile = TILE["bent" if static["bent"] else "regular"]
+    per_chunk = chunk // tile
+    step = lanes * chunk
+    host = [np.asarray(x) for x in flat]
+    parts: list[list[np.ndarray]] = [[] for _ in range(5)]  # the kernel's 5 outputs
+    for i in range(0, n, step):
+        c = min(step, n - i)
+        k = -(-c // (tile * lanes))  # tiles per lane that hold pairs (<= per_chunk)
+        full = k == per_chunk and c == step  # a whole chunk: the slices as they are
+        piece = []
+        for x in host:
+            seg = x[i : i + c]
+            if not full:
+                core = x.shape[1:]
+                pad = np.broadcast_to(seg[:1], (lanes * k * tile - c,) + core)
+                seg = np.concatenate([seg, pad]).reshape((lanes, k, tile) + core)
+                buf = np.array(np.broadcast_to(seg[:1, :1, :1], (lanes, per_chunk, tile) + core))
+                buf[:, :k] = seg
+                seg = buf.reshape((step,) + core)
+            piece.append(seg)
+        outs = _clearance_eager(
+            tuple(_spread(piece, lanes)), jnp.asarray(k, dtype=jnp.int32), **static
+        )
+        for acc, o in zip(parts, outs, strict=True):
+            o = np.asarray(o)
+            if not full:
+                o = o.reshape((lanes, per_chunk, tile) + o.shape[1:])[:, :k]
+                o = o.reshape((lanes * k * tile,) + o.shape[3:])[:c]
+            acc.append(o)
+    return [jnp.asarray(acc[0] if len(acc) == 1 else np.concatenate(acc)) for acc in parts]
+
+
 def _pad(flat: list[Array], size: int) -> list[Array]:
     """Pad pairs (leading axis) to ``size`` by repeating the first pair (its results are
     dropped afterwards)."""
@@ -447,13 +534,14 @@ def clearance(
         obstacle: :class:`~lpjax.Cuboid` (p >= 2), own p and half-lengths; its
             leaves may carry batch axes (``half_lengths`` (..., 3), ``p`` (...)).
         obstacle_pose: :class:`~lpjax.Pose`.
-        chunk_size: batches of more than this many pairs are padded to whole
-            chunks of it (rounded up to whole tiles; default
-            :data:`DEFAULT_CHUNK_SIZE`), smaller ones to a power of two of tiles:
-            this bounds the number of compiled shapes. Eager calls run one chunk
-            per call of one compiled program, so batch sizes above a chunk need no
-            new compilation. It changes no result; memory is bounded by the tile
-            (:data:`TILE`).
+        chunk_size: pairs per lane that one call of the compiled program takes
+            (rounded up to whole tiles, at least two; default
+            :data:`DEFAULT_CHUNK_SIZE`). Eager calls run every batch through the
+            one program of this size, chunk by chunk, computing only the tiles
+            that hold pairs; under a transformation, batches above it are padded
+            to whole chunks and smaller ones to a power of two of tiles (one
+            program per bucket). It changes no eager result; memory is bounded by
+            the tile (:data:`TILE`).
         iterations: Newton iterations (default 10 regular, 20 bent). A traced
             count: every value runs the same compiled program.
         pieces: bent robots only: straight boxes used for seeding (default 8).
@@ -490,28 +578,19 @@ def clearance(
     flat = [x.reshape((n,) + c) for x, c in zip(leaves, core, strict=True)]
     lanes = _lanes()
     tile = TILE["bent" if bent else "regular"]
-    total = _num_tiles(n, chunk, tile, lanes) * tile
-    flat = _pad(flat, total)
-    run = functools.partial(
-        _clearance_flat,
+    static = dict(
         bent=bent,
         iters=jnp.asarray(int(iters), dtype=jnp.int32),
         pieces=pieces if bent else 1,
         starts=starts if bent else 1,
         lanes=lanes,
     )
-    # Pairs per call for eager batches above one chunk per lane (module docstring,
-    # Batching): each call is the program of exactly one chunk per lane, whatever n.
-    step = lanes * _chunk_tiles(chunk, tile) * tile
-    if total > step and is_concrete(flat):
-        host = [np.asarray(x) for x in flat]
-        parts = [
-            run(tuple(_spread([x[i : i + step] for x in host], lanes)))
-            for i in range(0, total, step)
-        ]
-        outs = [jnp.asarray(np.concatenate([np.asarray(p[k]) for p in parts])) for k in range(5)]
+    per_chunk = _chunk_tiles(chunk, tile)
+    if is_concrete(flat):
+        outs = _eager_chunks(flat, n, per_chunk * tile, lanes, static)
     else:
-        outs = run(tuple(_spread(flat, lanes)))
+        total = _num_tiles(n, chunk, tile, lanes) * tile
+        outs = _clearance_flat(tuple(_spread(_pad(flat, total), lanes)), **static)
     value, point, mult, conv, count = (x[:n] for x in outs)
     return build(
         Clearance,
