@@ -447,16 +447,19 @@ def test_sharded_batch_is_split_across_devices():
             x = np.concatenate([x, np.repeat(x[:1], 2 * kp - n, 0)]).reshape((2, kp) + x.shape[1:])
             x = np.concatenate([x, np.repeat(x[:, :1], chunk - kp, 1)], 1)
             full.append(jax.device_put(x.reshape((2 * chunk,) + x.shape[2:]), sh))
+        # (the arguments as clearance passes them: the eager call below reuses this program)
         ev = C._clearance_eager(
-            tuple(full), jnp.asarray(k, jnp.int32), bent=False, iters=10, pieces=1, starts=1,
-            lanes=2,
+            tuple(full), jnp.asarray(k, jnp.int32), bent=False,
+            iters=jnp.asarray(10, jnp.int32), pieces=1, starts=1, lanes=2,
         )[0]
+        n_eager = C._clearance_eager._cache_size()
         assert ev.sharding.spec == PartitionSpec("pairs"), ev.sharding
         assert [s.data.shape[0] for s in ev.addressable_shards] == [chunk, chunk]
         def run(p, q):
             return C.clearance(robot, lpjax.Pose(p, q), obstacle, op).value
         jitted = np.asarray(jax.jit(run)(jax.device_put(pos, sh), jax.device_put(quat, sh)))
         eager = np.asarray(run(pos, quat))
+        assert C._clearance_eager._cache_size() == n_eager  # the same program
         ev = np.asarray(ev).reshape(2, chunk)[:, :kp].reshape(-1)[:n]
         np.testing.assert_array_equal(ev, eager)
         np.testing.assert_allclose(np.asarray(value)[:n], eager, rtol=1e-12, atol=1e-14)
