@@ -1060,8 +1060,9 @@ class Planner:
         """Padded size of a request for ``k`` samples: a multiple of
         :data:`CLEARANCE_BLOCK` and at least the dense check's sample count, so that
         node-only requests (refinement, the result's collocation data) and the dense
-        checks, before and after refinements, share one compiled clearance solver (a
-        bent robot's costs 20-50 s to compile, per size)."""
+        checks, before and after refinements, share one compiled spline sampler and
+        lower bound (both compiled per size; the clearance solver itself, 20-50 s to
+        compile for a bent robot, is one program for every eager batch size)."""
         size = max(int(k), self.dense_tau().size)
         return -(-size // CLEARANCE_BLOCK) * CLEARANCE_BLOCK
 
