@@ -540,8 +540,10 @@ def clearance(
             one program of this size, chunk by chunk, computing only the tiles
             that hold pairs; under a transformation, batches above it are padded
             to whole chunks and smaller ones to a power of two of tiles (one
-            program per bucket). It changes no eager result; memory is bounded by
-            the tile (:data:`TILE`).
+            program per bucket). It changes no eager result; the kernel's
+            intermediates are bounded by the tile (:data:`TILE`), an eager call's
+            inputs and outputs by one chunk per lane (about 240 bytes a pair, padding
+            included: a chunk far above the batch only wastes that memory).
         iterations: Newton iterations (default 10 regular, 20 bent). A traced
             count: every value runs the same compiled program.
         pieces: bent robots only: straight boxes used for seeding (default 8).
