@@ -350,27 +350,37 @@ def _pair_fn(bent: bool, pieces: int, starts: int):
     return pair
 
 
-@functools.partial(jax.jit, static_argnames=("bent", "pieces", "starts", "lanes"))
-def _clearance_flat(leaves, *, bent, iters, pieces, starts, lanes):
-    """The pairs of ``leaves`` (lanes * m * tile of them, m >= 2): ``lanes`` independent
-    loops (``vmap`` over lanes of ``lax.map`` over tiles). The lane axis is what a
-    batch sharded across devices is partitioned along: each device runs its own loop."""
+def _tiled_pairs(leaves, *, bent, iters, pieces, starts, lanes, loop, min_tiles):
+    """``loop(tiles, vpair)`` over the pairs of ``leaves`` (lanes * m * tile of them,
+    m >= ``min_tiles``) reshaped to (m, tile, ...) tiles, ``vmap``-ed over the
+    ``lanes`` leading blocks when there are several: the lane axis is what a batch
+    sharded across devices is partitioned along, so each device runs its own loop.
+    ``vpair`` is the per-pair kernel vmapped over a tile."""
     pair_fn = _pair_fn(bent, pieces, starts)
-
-    def pair(th):
-        return pair_fn(th, iters)
-
+    vpair = jax.vmap(lambda th: pair_fn(th, iters))
     tile = TILE["bent" if bent else "regular"]
     n = leaves[0].shape[0]
     m = n // (tile * lanes)
-    assert m >= 2 and m * tile * lanes == n, (n, tile, lanes)
-    if lanes == 1:  # the one-device program, unchanged
-        tiles = tuple(x.reshape((m, tile) + x.shape[1:]) for x in leaves)
-        outs = jax.lax.map(jax.vmap(pair), tiles)
-        return tuple(o.reshape((n,) + o.shape[2:]) for o in outs)
-    tiles = tuple(x.reshape((lanes, m, tile) + x.shape[1:]) for x in leaves)
-    outs = jax.vmap(lambda t: jax.lax.map(jax.vmap(pair), t))(tiles)
-    return tuple(o.reshape((n,) + o.shape[3:]) for o in outs)
+    assert m >= min_tiles and m * tile * lanes == n, (n, tile, lanes)
+    lead = (m, tile) if lanes == 1 else (lanes, m, tile)
+    tiles = tuple(x.reshape(lead + x.shape[1:]) for x in leaves)
+    run = functools.partial(loop, vpair=vpair)
+    outs = run(tiles) if lanes == 1 else jax.vmap(run)(tiles)
+    return tuple(o.reshape((n,) + o.shape[len(lead) :]) for o in outs)
+
+
+@functools.partial(jax.jit, static_argnames=("bent", "pieces", "starts", "lanes"))
+def _clearance_flat(leaves, *, bent, iters, pieces, starts, lanes):
+    """The program of traced calls: every pair of ``leaves`` (at least two tiles per
+    lane), one ``lax.map`` over the tiles per lane (differentiable)."""
+
+    def loop(tiles, vpair):
+        return jax.lax.map(vpair, tiles)
+
+    return _tiled_pairs(
+        leaves, bent=bent, iters=iters, pieces=pieces, starts=starts, lanes=lanes, loop=loop,
+        min_tiles=2,
+    )  # fmt: skip
 
 
 @functools.partial(jax.jit, static_argnames=("bent", "pieces", "starts", "lanes"))
@@ -385,23 +395,14 @@ def _clearance_eager(leaves, active, *, bent, iters, pieces, starts, lanes):
     tile of every eager call runs the same code. Not differentiable (a loop with a
     traced trip count has no transpose); differentiated and traced calls go through
     :func:`_clearance_flat`, which is only ever given tracers."""
-    pair_fn = _pair_fn(bent, pieces, starts)
 
-    def pair(th):
-        return pair_fn(th, iters)
-
-    tile = TILE["bent" if bent else "regular"]
-    n = leaves[0].shape[0]
-    m = n // (tile * lanes)
-    assert m >= 1 and m * tile * lanes == n, (n, tile, lanes)
-
-    def loop(tiles):
-        shapes = jax.eval_shape(jax.vmap(pair), tuple(x[0] for x in tiles))
+    def loop(tiles, vpair):
+        m = tiles[0].shape[0]
+        shapes = jax.eval_shape(vpair, tuple(x[0] for x in tiles))
         init = tuple(jnp.zeros((m,) + o.shape, o.dtype) for o in shapes)
 
         def body(i, outs):
-            th = tuple(jax.lax.dynamic_index_in_dim(x, i, keepdims=False) for x in tiles)
-            res = jax.vmap(pair)(th)
+            res = vpair(tuple(jax.lax.dynamic_index_in_dim(x, i, keepdims=False) for x in tiles))
             return tuple(
                 jax.lax.dynamic_update_index_in_dim(o, r, i, 0)
                 for o, r in zip(outs, res, strict=True)
@@ -409,12 +410,10 @@ def _clearance_eager(leaves, active, *, bent, iters, pieces, starts, lanes):
 
         return jax.lax.fori_loop(0, active, body, init)
 
-    if lanes == 1:
-        outs = loop(tuple(x.reshape((m, tile) + x.shape[1:]) for x in leaves))
-        return tuple(o.reshape((n,) + o.shape[2:]) for o in outs)
-    tiles = tuple(x.reshape((lanes, m, tile) + x.shape[1:]) for x in leaves)
-    outs = jax.vmap(loop)(tiles)
-    return tuple(o.reshape((n,) + o.shape[3:]) for o in outs)
+    return _tiled_pairs(
+        leaves, bent=bent, iters=iters, pieces=pieces, starts=starts, lanes=lanes, loop=loop,
+        min_tiles=1,
+    )  # fmt: skip
 
 
 def _eager_chunks(flat: list[Array], n: int, chunk: int, lanes: int, static) -> list[Array]:
