@@ -16,7 +16,12 @@ compile time measured separately with ``jax.jit(f).lower(...).compile()``):
 * ``bent_clearance``: the same for the bendable robot (5, 1, 1), kappa = 0.35;
 * ``safety_jacobian``: residuals + forward-mode Jacobians of the safety
   constraints (:func:`lpjax.collision.residuals_and_jacobian`), pairs/s;
-* ``verdict_agreement``: value > 1 vs coal's exact box verdict on 20 000 poses.
+* ``verdict_agreement``: value > 1 vs coal's exact box verdict on 20 000 poses;
+* ``eager_clearance`` (``--only eager``): eager calls (concrete input, no ``jit``) of
+  batch sizes 1 .. 3000 one after the other in a fresh process: the first call's
+  seconds (compilation included), the median of ``--repeats`` further calls, and
+  how many programs the eager path compiled in all (``programs_compiled``; one
+  per robot kind since the eager program computes only the tiles that hold pairs).
 
 ``--devices N`` (N > 1) runs JAX on N CPU devices
 (``XLA_FLAGS=--xla_force_host_platform_device_count=N``, set before JAX starts)
@@ -217,6 +222,42 @@ def bench_jacobian(repeats):
             )
 
 
+def bench_eager(repeats):
+    import importlib
+
+    mod = importlib.import_module("lpjax.collision.clearance")  # the module, not the function
+    obstacle = lpjax.Cuboid(OBSTACLE_HL, 200.0)
+    robots = {
+        "Cuboid": lpjax.Cuboid((2.0, 1.0, 1.0), 200.0),
+        "BentCuboid": lpjax.BentCuboid((5.0, 1.0, 1.0), 0.35, 200.0),
+    }
+    _, pos, quat = poses(3000, seed=11)
+    for rname, robot in robots.items():
+        eager = getattr(mod, "_clearance_eager", None)  # absent before a single program
+        before = (eager or mod._clearance_flat)._cache_size()
+        for n in (1, 40, 300, 1000, 3000):
+            pose = lpjax.Pose(pos[:n], quat[:n])
+            t = time.perf_counter()
+            jax.block_until_ready(clearance(robot, pose, obstacle, OBSTACLE_POSE).value)
+            first = time.perf_counter() - t
+            ts = []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                jax.block_until_ready(clearance(robot, pose, obstacle, OBSTACLE_POSE).value)
+                ts.append(time.perf_counter() - t)
+            emit(
+                name="eager_clearance",
+                params={"batch": n, "robot": rname, "p": 200.0},
+                first_call_seconds=first,
+                **stats(n, np.array(ts)),
+            )
+        emit(
+            name="eager_clearance_programs",
+            params={"robot": rname, "batches": [1, 40, 300, 1000, 3000]},
+            programs_compiled=(eager or mod._clearance_flat)._cache_size() - before,
+        )
+
+
 def bench_agreement():
     import coal
     from test_clearance_oracle import coal_signed_distance
@@ -263,7 +304,7 @@ def main():
     ap.add_argument("--devices", type=int, default=1, help="CPU devices, poses sharded across them")
     ap.add_argument(
         "--only",
-        choices=("clearance", "jacobian", "agreement"),
+        choices=("clearance", "jacobian", "agreement", "eager"),
         help="run one part only (default: all)",
     )
     a = ap.parse_args()
@@ -272,6 +313,9 @@ def main():
         return
     if a.only == "agreement":
         bench_agreement()
+        return
+    if a.only == "eager":
+        bench_eager(a.repeats)
         return
     batches = [n for n in (1_000, 10_000, 100_000, 1_000_000) if n <= a.max_batch]
     bench_clearance(lpjax.Cuboid((2.0, 1.0, 1.0), 200.0), "clearance", batches, a.repeats, True)
