@@ -137,26 +137,32 @@ def test_fuzz_forward_gradient_finite_and_matches_finite_differences(sampled):
     assert np.isfinite(jac).all(), int((~np.isfinite(jac)).any(1).sum())
     # Independent check on the well-conditioned pairs: centre distance 0.1 .. 100,
     # converged, not in contact, and the value smooth there (FD at h and 2h agree).
-    # Same batch shape as ``sampled``: the compiled primal is reused.
+    # The finite differences are taken on the pairs that pass the first three tests
+    # only (about 1 in 10 here): eager results do not depend on the batch, so these
+    # are the bits the whole batch would give for them.
     dist = np.linalg.norm(s["r_pos"] - s["o_pos"], axis=1)
-    ok = np.asarray(c0.converged) & (np.asarray(c0.value) > 1.05) & (dist > 0.1) & (dist < 1e2)
-    h = 1e-6 * np.maximum(dist, 1.0)
+    pre = np.asarray(c0.converged) & (np.asarray(c0.value) > 1.05) & (dist > 0.1) & (dist < 1e2)
+    idx = np.flatnonzero(pre)
+    robot_s, _, obstacle_s, op_s = _subset(sampled, idx)
+    value_s = _value_fn(robot_s, obstacle_s, op_s, q[idx])
+    pos_s, jac_s = pos[idx], jac[idx]
+    h = 1e-6 * np.maximum(dist[idx], 1.0)
     fds = []
     for scale in (1.0, 2.0):
         cols = []
         for axis in range(3):
-            e = np.zeros((n, 3))
+            e = np.zeros((idx.size, 3))
             e[:, axis] = scale * h
-            diff = np.asarray(value(pos + e)) - np.asarray(value(pos - e))
+            diff = np.asarray(value_s(pos_s + e)) - np.asarray(value_s(pos_s - e))
             cols.append(diff / (2 * scale * h))
         fds.append(np.stack(cols, 1))
     scale_g = np.maximum(np.abs(fds[0]).max(1, keepdims=True), 1e-3)
-    ok &= (np.abs(fds[0] - fds[1]) / scale_g).max(1) < 1e-4
+    ok = (np.abs(fds[0] - fds[1]) / scale_g).max(1) < 1e-4
     assert ok.sum() >= 50, "too few well-conditioned pairs to compare"
-    err = (np.abs(jac - fds[0]) / scale_g).max(1)
+    err = (np.abs(jac_s - fds[0]) / scale_g).max(1)
     assert err[ok].max() < 1e-4, np.sort(err[ok])[-5:]
     # The gradient is not trivially zero where the bodies are apart.
-    assert (np.abs(jac[ok]).max(1) > 1e-6).all()
+    assert (np.abs(jac_s[ok]).max(1) > 1e-6).all()
 
 
 FIELDS = ("value", "point", "multiplier", "converged", "iterations")
