@@ -63,8 +63,8 @@ def _take(s: dict, n: int) -> dict:
 @pytest.fixture(scope="module", params=fuzz.ROBOTS)
 def sampled(request):
     """All three obstacle families for one robot kind, in one batch, default chunking:
-    one call per chunk of the one-chunk program that every eager batch above a chunk
-    runs (test_clearance_oracle's included, so the compilation is shared)."""
+    one call per chunk of the one program that every eager batch runs
+    (test_clearance_oracle's included, so the compilation is shared)."""
     rng = np.random.default_rng([SEED, fuzz.ROBOTS.index(request.param)])
     fams = [f for f in fuzz.FAMILIES if f[0] == request.param]
     s = _concat([fuzz.sample(f, POSES_PER_FAMILY, rng) for f in fams])

@@ -489,14 +489,15 @@ def _chunk_tiles(chunk: int, tile: int) -> int:
 
 
 def _num_tiles(n: int, chunk: int, tile: int, lanes: int = 1) -> int:
-    """Tiles the batch is padded to: at least 2 per lane, per lane a power of two up to
-    one chunk, whole chunks beyond (a chunk is ``chunk`` pairs rounded up to whole
-    tiles, at least two).
+    """Tiles a traced batch is padded to: at least 2 per lane, per lane a power of two
+    up to one chunk, whole chunks beyond (a chunk is ``chunk`` pairs rounded up to
+    whole tiles, at least two).
 
     At least 2 per lane so that XLA never inlines a lane's loop (it does for a trip
     count of 1, and the inlined kernel is compiled, hence rounded, differently). The
-    buckets bound the number of distinct shapes, hence of compilations, over calls
-    with varying batch sizes.
+    buckets bound the number of distinct shapes, hence of compilations, over traced
+    calls with varying batch sizes (eager calls need no buckets: one program,
+    :func:`_clearance_eager`).
     """
     need = -(-n // (tile * lanes))  # tiles per lane
     per_chunk = _chunk_tiles(chunk, tile)
