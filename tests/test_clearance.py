@@ -495,6 +495,21 @@ def test_padding_gives_every_lane_at_least_two_tiles():
         assert got == tiles, (lanes, got)
 
 
+def test_an_empty_batch_gives_empty_results():
+    """Zero pairs, eager and under jit: empty fields of the right shapes and dtypes
+    (padding had no first pair to copy, and failed inside numpy / jax)."""
+    robot = lpjax.Cuboid((2.0, 1.0, 1.0), 20.0)
+    obstacle = lpjax.Cuboid(OBSTACLE_HL, 20.0)
+
+    def run(position):
+        return clearance(robot, lpjax.Pose(position), obstacle, lpjax.Pose(jnp.zeros(3)))
+
+    for c in (run(np.zeros((0, 2, 3))), jax.jit(run)(jnp.zeros((0, 2, 3)))):
+        assert c.value.shape == (0, 2) and c.point.shape == (0, 2, 3)
+        assert c.multiplier.shape == (0, 2) and c.converged.dtype == bool
+        assert c.iterations.shape == (0, 2) and c.iterations.dtype == jnp.int32
+
+
 def test_bad_input_raises_clear_errors():
     robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
     obstacle = lpjax.Cuboid(OBSTACLE_HL, 200.0)

@@ -588,7 +588,9 @@ def clearance(
         lanes=lanes,
     )
     per_chunk = _chunk_tiles(chunk, tile)
-    if is_concrete(flat):
+    if n == 0:  # an empty batch: nothing to compute (and no first pair to pad with)
+        outs = [jnp.zeros((0,) + core, jnp.float64) for core in ((), (3,), (), (), ())]
+    elif is_concrete(flat):
         outs = _eager_chunks(flat, n, per_chunk * tile, lanes, static)
     else:
         total = _num_tiles(n, chunk, tile, lanes) * tile
