@@ -233,8 +233,9 @@ def bench_eager(repeats):
     }
     _, pos, quat = poses(3000, seed=11)
     for rname, robot in robots.items():
-        eager = getattr(mod, "_clearance_eager", None)  # absent before a single program
-        before = (eager or mod._clearance_flat)._cache_size()
+        # the eager program (before it existed, eager calls ran _clearance_flat)
+        prog = getattr(mod, "_clearance_eager", mod._clearance_flat)
+        before = prog._cache_size()
         for n in (1, 40, 300, 1000, 3000):
             pose = lpjax.Pose(pos[:n], quat[:n])
             t = time.perf_counter()
@@ -254,7 +255,7 @@ def bench_eager(repeats):
         emit(
             name="eager_clearance_programs",
             params={"robot": rname, "batches": [1, 40, 300, 1000, 3000]},
-            programs_compiled=(eager or mod._clearance_flat)._cache_size() - before,
+            programs_compiled=prog._cache_size() - before,
         )
 
 

@@ -109,6 +109,7 @@ import numpy as np
 
 from .. import _config  # noqa: F401  (x64)
 from .. import _validate as V_
+from .._batch import blocks_in_place
 from .._pytree import build, is_concrete, pytree_dataclass
 from ..geometry.shapes import BentCuboid, Cuboid
 from ..se3 import Pose
@@ -397,18 +398,14 @@ def _clearance_eager(leaves, active, *, bent, iters, pieces, starts, lanes):
     :func:`_clearance_flat`, which is only ever given tracers."""
 
     def loop(tiles, vpair):
-        m = tiles[0].shape[0]
-        shapes = jax.eval_shape(vpair, tuple(x[0] for x in tiles))
-        init = tuple(jnp.zeros((m,) + o.shape, o.dtype) for o in shapes)
+        m, tile = tiles[0].shape[:2]
+        flat = tuple(x.reshape((m * tile,) + x.shape[2:]) for x in tiles)
 
-        def body(i, outs):
-            res = vpair(tuple(jax.lax.dynamic_index_in_dim(x, i, keepdims=False) for x in tiles))
-            return tuple(
-                jax.lax.dynamic_update_index_in_dim(o, r, i, 0)
-                for o, r in zip(outs, res, strict=True)
-            )
+        def block(at):
+            return vpair(tuple(jax.lax.dynamic_slice_in_dim(x, at, tile) for x in flat))
 
-        return jax.lax.fori_loop(0, active, body, init)
+        outs = blocks_in_place(block, active, lambda i: i * tile, m * tile)
+        return tuple(o.reshape((m, tile) + o.shape[1:]) for o in outs)
 
     return _tiled_pairs(
         leaves, bent=bent, iters=iters, pieces=pieces, starts=starts, lanes=lanes, loop=loop,

@@ -79,6 +79,7 @@ import numpy as np
 
 from .. import _config  # noqa: F401  (x64)
 from .. import _validate as V_
+from .._batch import blocks_in_place
 from .._pytree import build, is_concrete, pytree_dataclass
 from ..geometry.shapes import CORNER_SIGNS, BentCuboid, Cuboid
 from ..se3 import Pose
@@ -582,17 +583,7 @@ def _grid_jacobian_by_node_chunks(form, robot, robot_poses, obstacles, obstacle_
         return grid_jacobian(form, rob, jax.tree.map(take, robot_poses), obstacles,
                              obstacle_poses, v_c, take(lam), margin)  # fmt: skip
 
-    shapes = jax.eval_shape(block, 0)
-    init = tuple(jnp.zeros((t,) + s.shape[1:], s.dtype) for s in shapes)
-
-    def body(i, outs):
-        start = jnp.minimum(i * c, t - c)
-        return tuple(
-            jax.lax.dynamic_update_slice_in_dim(o, b, start, axis=0)
-            for o, b in zip(outs, block(start), strict=True)
-        )
-
-    return jax.lax.fori_loop(0, n, body, init)
+    return blocks_in_place(block, n, lambda i: jnp.minimum(i * c, t - c), t)
 
 
 @partial(jax.jit, static_argnums=0)
