@@ -8,7 +8,10 @@ same run on the same points. Compile time is measured separately
 (``jax.jit(f).lower(...).compile()``); run times are medians over repeats.
 
 Prints one JSON object per line: the compile time, the timing of each
-implementation (median, min, max, interquartile range over repeats, points/s), the
+implementation (median, min, max, interquartile range over repeats, points/s),
+interleaved (a, b, a, b: each call follows the other implementation's, so caches,
+the allocator's free memory and the thread pool are cold) and back to back (groups of
+calls of one implementation in a row: the steady state of a loop of evaluations), the
 timing of a "memory floor" kernel with the same inputs and outputs and almost no
 arithmetic (what writing the outputs alone costs here), and the speed-up jax / numpy
 with the ceiling numpy / floor that no kernel can pass. Not a test: nothing is
@@ -103,6 +106,20 @@ def timed_pair(fn_a, fn_b, repeats):
     return np.array(times_a), out_a, np.array(times_b), out_b
 
 
+def timed_back_to_back(fn_a, fn_b, repeats, groups=3):
+    """``groups`` rounds of ``repeats`` calls of a in a row, then of b in a row: each
+    implementation in its steady state (caches, allocator and thread pool warm from
+    its own previous call), as a loop of batch evaluations sees it."""
+    times_a, times_b = [], []
+    for _ in range(groups):
+        for fn, times in ((fn_a, times_a), (fn_b, times_b)):
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn())
+                times.append(time.perf_counter() - t0)
+    return np.array(times_a), np.array(times_b)
+
+
 def stats(times, n_points):
     q1, med, q3 = np.percentile(times, [25, 50, 75])
     return {
@@ -185,6 +202,14 @@ def main() -> None:
         emit({"name": "geometry_level_grad", "impl": "numpy (vectorised)", **head,
               **np_stats, "unit": "s"})  # fmt: skip
 
+        b2b_jax, b2b_np = timed_back_to_back(run_jax, run_np, max(3, args.repeats // 3))
+        b2b_jax_stats = stats(b2b_jax, n)
+        b2b_np_stats = stats(b2b_np, n)
+        emit({"name": "geometry_level_grad_back_to_back", "impl": "jax.jit(shape.level_and_grad)",
+              **head, **b2b_jax_stats, "unit": "s"})  # fmt: skip
+        emit({"name": "geometry_level_grad_back_to_back", "impl": "numpy (vectorised)", **head,
+              **b2b_np_stats, "unit": "s"})  # fmt: skip
+
         floor = jax.jit(_floor_kernel).lower(pts).compile()
         jax.block_until_ready(floor(pts))
         floor_times, _, _, _ = timed_pair(functools.partial(floor, pts), lambda: 0, args.repeats)
@@ -202,6 +227,7 @@ def main() -> None:
                     np_stats["median_s"] / floor_stats["median_s"]
                 ),
                 "ratio_of_paired_repeats_median": float(np.median(np_times / jax_times)),
+                "ratio_back_to_back": b2b_np_stats["median_s"] / b2b_jax_stats["median_s"],
                 "target_ratio": 20.0,
                 "max_rel_diff_level": float(
                     np.max(np.abs(np.asarray(lv) - ln) / np.maximum(ln, 1e-300))

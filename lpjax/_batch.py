@@ -7,6 +7,7 @@ dimensions here, on purpose, instead of relying on implicit rank promotion.
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -68,3 +69,48 @@ def blocks_in_place(
         )
 
     return jax.lax.fori_loop(0, count, body, init)
+
+
+# Points per block of :func:`pointwise_in_blocks`: the intermediates of a level +
+# gradient kernel over one block (a dozen arrays of 8 bytes a point, ~5 MB) stay in
+# the last-level cache. Of 2e4 - 2e5, 5e4 was fastest here with other work between
+# calls, 2e4 - 5e4 back to back (benchmarks/geometry.py's kernels, 2026-12-22).
+POINT_BLOCK = 50_000
+
+
+def pointwise_in_blocks(kernel: Callable[[Any], Any], v: Any, block: int | None = None) -> Any:
+    """``kernel(v)`` for a pointwise kernel, evaluated block by block for large batches.
+
+    ``v`` is (..., k); ``kernel`` maps (m, k) points to an array or a tuple of arrays
+    with leading axis m, each row depending on its own point only. From
+    ``2 * block`` points on (``block`` defaults to :data:`POINT_BLOCK`, read at call
+    time), the flattened points run through :func:`blocks_in_place` in blocks of
+    ``block``; the last block is shifted back to end at the last point, so it
+    overlaps its neighbour instead of being padded (no copy of the input).
+    Smaller batches call ``kernel`` once.
+
+    Why: XLA:CPU does not fuse a level + gradient kernel into one loop; it writes
+    each intermediate to memory, which for 10^6 points meant 50-100 MB of fresh
+    temporaries per call. Per block they stay in cache, and the temporary memory
+    is bounded by the block.
+    """
+    block = POINT_BLOCK if block is None else int(block)
+    v = jnp.asarray(v, jnp.float64)
+    batch = v.shape[:-1]
+    n = math.prod(batch)
+    if n < 2 * block:
+        return kernel(v)
+    flat = v.reshape(n, v.shape[-1])
+    one = jax.eval_shape(kernel, jax.ShapeDtypeStruct((block, v.shape[-1]), v.dtype))
+    outs = blocks_in_place(
+        lambda at: _as_tuple(kernel(jax.lax.dynamic_slice_in_dim(flat, at, block))),
+        -(-n // block),
+        lambda i: jnp.minimum(i * block, n - block),
+        n,
+    )
+    shaped = tuple(o.reshape(batch + o.shape[1:]) for o in outs)
+    return shaped if isinstance(one, tuple) else shaped[0]
+
+
+def _as_tuple(x: Any) -> tuple[Any, ...]:
+    return x if isinstance(x, tuple) else (x,)

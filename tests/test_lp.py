@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 import lpjax  # noqa: F401  (x64)
-from lpjax.geometry import lp_norm, lp_norm_grad, lp_norm_hess, paper
+from lpjax.geometry import lp_norm, lp_norm_and_grad, lp_norm_grad, lp_norm_hess, paper
 
 EPS = float(np.finfo(np.float64).eps)
 CTX = decimal.Context(prec=60, Emax=decimal.MAX_EMAX, Emin=decimal.MIN_EMIN)
@@ -367,3 +367,33 @@ def test_integer_exponent_powering_matches_exp_log_path(p):
     np.testing.assert_allclose(
         np.asarray(dndp), np.asarray(dndp_batch), rtol=8 * p * EPS, atol=1e-300
     )
+
+
+def _conds(jaxpr, depth=0):
+    """Depths of the cond equations of a jaxpr, sub-jaxprs included."""
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "cond":
+            found.append(depth)
+        for param in eqn.params.values():
+            subs = param if isinstance(param, (tuple, list)) else (param,)
+            for sub in subs:
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    found += _conds(inner, depth + (eqn.primitive.name == "cond"))
+    return found
+
+
+@pytest.mark.parametrize("fn", [lp_norm, lp_norm_grad, lp_norm_and_grad])
+def test_power_formula_is_chosen_once_around_the_whole_kernel(fn):
+    """The integer / general choice of the powers is one run-time branch around the
+    whole kernel (so XLA fuses each branch whole; a branch inside splits the fusion
+    and writes its operands and results to memory), with none nested in it: outside
+    the branch only scalars are computed. A batch of exponents takes exp(e log r)
+    with no branch at all."""
+    pts = jnp.ones((5, 3))
+    jaxpr = jax.make_jaxpr(fn)(pts, SIGMA, 200.0).jaxpr
+    assert _conds(jaxpr) == [0]
+    outside = [e for e in jaxpr.eqns if e.primitive.name != "cond"]
+    assert all(v.aval.shape == () for e in outside for v in e.outvars), outside
+    assert _conds(jax.make_jaxpr(fn)(pts, SIGMA, jnp.full(5, 200.0)).jaxpr) == []

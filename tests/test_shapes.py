@@ -288,3 +288,78 @@ def test_level_of_top_level_exports():
     assert lpjax.Cuboid is Cuboid and lpjax.BentCuboid is BentCuboid
     v = np.array([[0.1, 0.2, 0.3]])
     np.testing.assert_allclose(lpjax.lp_norm(v, HL, 4.0), Cuboid(HL, 4.0).level(v))
+
+
+# ----------------------------------------------------------------------------- blocks
+_BLOCKED_SHAPES = [
+    Cuboid(HL, 200.0),  # integer exponent: repeated squaring
+    BentCuboid(HL, 0.0, 7.5),  # the series branch of unbend, exp(e log r) powers
+]
+
+
+def _has_while(fn, *args) -> bool:
+    """Whether the program of ``fn`` loops (a fori_loop with static bounds is a scan)."""
+    text = str(jax.make_jaxpr(fn)(*args))
+    return "while[" in text or "scan[" in text
+
+
+@pytest.mark.parametrize("shape", _BLOCKED_SHAPES, ids=lambda s: f"{type(s).__name__}")
+def test_large_batches_run_in_blocks_with_the_results_of_one_pass(shape, monkeypatch):
+    """From 2 * POINT_BLOCK points on, level / grad / level_and_grad / hess run block
+    by block (the last block shifted back to overlap its neighbour). With the block
+    made small, a (3, 71) batch takes 4 blocks; every output, its jvp / grad in the
+    points and the shape's parameters, jit and vmap over shapes must equal the
+    one-pass evaluation (the same block made larger than the batch) to rounding
+    (XLA fuses the two programs differently: 1.4e-14 relative seen in a Hessian)."""
+    import lpjax._batch as B
+
+    rng = np.random.default_rng(11)
+    pts = jnp.asarray(rng.uniform(-1.6, 1.6, (3, 71, 3)) * HL)
+    methods = ("level", "grad", "level_and_grad", "hess")
+
+    def evaluate(sh, v):
+        return tuple(getattr(sh, m)(v) for m in methods)
+
+    def param_grads(sh, v):
+        # d/d(parameters) and d/d(points) of a scalar of all outputs
+        def total(s, w):
+            lv, g = s.level_and_grad(w)
+            return jnp.sum(lv**2) + jnp.sum(g * w)
+
+        return jax.grad(total, argnums=(0, 1))(sh, v)
+
+    monkeypatch.setattr(B, "POINT_BLOCK", 10**9)
+    assert not _has_while(lambda v: shape.level(v), pts)
+    ref = jax.tree.leaves(jax.jit(lambda s, v: (evaluate(s, v), param_grads(s, v)))(shape, pts))
+
+    monkeypatch.setattr(B, "POINT_BLOCK", 64)
+    for m in methods:
+        assert _has_while(lambda v, m=m: getattr(shape, m)(v), pts), m
+    got = jax.tree.leaves(jax.jit(lambda s, v: (evaluate(s, v), param_grads(s, v)))(shape, pts))
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref, strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.shape == b.shape
+        # relative to each output's scale: the derivatives of the Hessian sum terms
+        # of very different sizes, whose rounding differs between the programs
+        assert np.max(np.abs(a - b)) <= 1e-13 * np.max(np.abs(b)), np.max(np.abs(a - b))
+
+    # vmap over two shapes of the same type (their leaves stacked)
+    other = jax.tree.map(lambda x: x * 1.0, shape)
+    other = type(shape)(*(np.asarray(x) for x in jax.tree.leaves(other)))
+    stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), shape, other)
+    lv = jax.vmap(lambda s: s.level(pts))(stacked)
+    np.testing.assert_allclose(np.asarray(lv[0]), np.asarray(ref[0]), rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(lv[1]), np.asarray(ref[0]), rtol=1e-14)
+
+
+@pytest.mark.parametrize("shape", [Cuboid(HL, 200.0), BentCuboid(HL, 0.3927, 200.0)],
+                         ids=["Cuboid", "BentCuboid"])  # fmt: skip
+def test_level_and_grad_of_a_million_points_needs_bounded_temporary_memory(shape):
+    """Compiled for 10^6 points, level + gradient keeps its temporaries to a few
+    blocks (XLA writes each unfused intermediate to memory: one pass over all the
+    points needed 48 MB (Cuboid) and 88 MB (BentCuboid) of temporaries)."""
+    pts = jax.ShapeDtypeStruct((10**6, 3), jnp.float64)
+    compiled = jax.jit(lambda s, v: s.level_and_grad(v)).lower(shape, pts).compile()
+    temp = compiled.memory_analysis().temp_size_in_bytes
+    assert temp < 12e6, temp

@@ -29,7 +29,8 @@ call, 1.7x slower on 3e6 numbers; the fast log made the level + gradient at
 p = 200.5 1.1-1.3x faster, benchmarks/geometry.py on an idle machine). For a scalar
 integer exponent (the paper's even p) r_i^(p-1) is formed by repeated squaring
 instead (ten multiplications, no log or exp; still faster than the general path
-with the fast log). Zero
+with the fast log); the test for an integer exponent is one run-time branch around
+the whole kernel (:func:`_by_exponent`). Zero
 coordinates are guarded with a double where (no log 0 is formed), and the powers
 carry a custom JVP written with powers (d r^e = e r^(e-1) dr + r^e log r de), so
 derivatives in x, sigma and p are exact, finite and well scaled to every order.
@@ -41,6 +42,8 @@ better than reductions over a minor axis of length 3.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -96,49 +99,67 @@ def _power_general(rs: Arrays, e: Array) -> Arrays:
     return tuple(_power1(r, e) for r in rs)
 
 
-@jax.custom_jvp
-def _pow(rs: Arrays, e: Array) -> Arrays:
-    """r^e for each 0 <= r <= 1 in ``rs`` (the n coordinates); e traced."""
+# The power formula of a kernel: repeated squaring ("int"), exp(e log r) ("general"),
+# or None: chosen at run time by a branch on the scalar exponent. XLA writes the
+# operands and results of a branch to memory instead of fusing them with their
+# neighbours (here the r_i and r_i^(p-1), six arrays the size of the batch), so the
+# public functions branch once, around the whole kernel (:func:`_by_exponent`), and
+# pass the choice down.
+def _int_exponent(e: Array) -> Array:
+    """True where repeated squaring computes r^e: e an integer in [0, 2^_INT_BITS)."""
+    return (e == jnp.round(e)) & (e >= 0) & (e < 2.0**_INT_BITS)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _pow(rs: Arrays, e: Array, mode: str | None = None) -> Arrays:
+    """r^e for each 0 <= r <= 1 in ``rs`` (the n coordinates); e traced.
+
+    ``mode`` "int" requires e to be an integer in [0, 2^_INT_BITS) (every exponent
+    the derivatives form from it is then one too: they decrease to 0).
+    """
     e = jnp.asarray(e, jnp.float64)
-    if e.ndim:  # a batch of exponents
+    if e.ndim or mode == "general":  # a batch of exponents, or known non-integer
         return _power_general(rs, e)
-    is_int = (e == jnp.round(e)) & (e >= 0) & (e < 2.0**_INT_BITS)
-    return jax.lax.cond(is_int, _power_int, _power_general, rs, e)
+    if mode == "int":
+        return _power_int(rs, e)
+    return jax.lax.cond(_int_exponent(e), _power_int, _power_general, rs, e)
 
 
-def _dpow_dr(rs: Arrays, e: Array) -> Arrays:
+def _dpow_dr(rs: Arrays, e: Array, mode: str | None) -> Arrays:
     """e r^(e-1) for each r, exactly 0 for e = 0 (no 0 * inf at r = 0)."""
-    lower = _pow(rs, jnp.where(e == 0, 1.0, e) - 1.0)
+    lower = _pow(rs, jnp.where(e == 0, 1.0, e) - 1.0, mode)
     return tuple(jnp.where(e == 0, 0.0, e * y) for y in lower)
 
 
 @_pow.defjvp
-def _pow_jvp(primals, tangents):
+def _pow_jvp(mode, primals, tangents):
     rs, e = primals
     drs, de = tangents
-    ys = _pow(rs, e)
-    slopes = _dpow_dr(rs, e)
+    ys = _pow(rs, e, mode)
+    slopes = _dpow_dr(rs, e, mode)
     dys = tuple(
         k * dr + y * _log_r(r) * de for r, y, k, dr in zip(rs, ys, slopes, drs, strict=True)
     )
     return ys, dys
 
 
-@jax.custom_jvp
-def _powers(rs: Arrays, p: Array) -> tuple[Arrays, Arrays]:
-    """(r^p, r^(p-1)) for each r >= 0: one log and one exp each (r^p = r^(p-1) r)."""
-    rpm1 = _pow(rs, p - 1.0)
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _powers(rs: Arrays, p: Array, mode: str | None = None) -> tuple[Arrays, Arrays]:
+    """(r^p, r^(p-1)) for each r >= 0: one log and one exp each (r^p = r^(p-1) r).
+
+    ``mode`` is the power formula of r^(p-1) (see :func:`_pow`)."""
+    rpm1 = _pow(rs, p - 1.0, mode)
     return tuple(t * r for t, r in zip(rpm1, rs, strict=True)), rpm1
 
 
 @_powers.defjvp
-def _powers_jvp(primals, tangents):
+def _powers_jvp(mode, primals, tangents):
     # Differentiate each power on its own: the product rule on r^(p-1) r would form
     # (p-1) r^(p-2) * r = inf * 0 at r = 0 for p < 2, where d(r^p) = p r^(p-1) dr is 0.
     rs, p = primals
     drs, dp = tangents
-    rp, rpm1 = _powers(rs, p)
-    slopes = _dpow_dr(rs, p - 1.0)
+    rp, rpm1 = _powers(rs, p, mode)
+    slopes = _dpow_dr(rs, p - 1.0, mode)
     d_rp, d_rpm1 = [], []
     for r, dr, y, t, k in zip(rs, drs, rp, rpm1, slopes, strict=True):
         lr = _log_r(r)
@@ -147,7 +168,26 @@ def _powers_jvp(primals, tangents):
     return (rp, rpm1), (tuple(d_rp), tuple(d_rpm1))
 
 
-def _parts(x: Array, sigma: Array, p: Array):
+def _by_exponent(kernel, p: Array, *args):
+    """``kernel(*args, mode=...)`` with the power formula chosen once for the kernel.
+
+    A scalar p gets one run-time branch around the whole kernel, so no branch
+    inside it splits its fusions; a batch of exponents takes exp(e log r).
+    Under ``vmap`` over exponents the branch becomes a select of both (correct, and
+    the price of batching a branch).
+    """
+    p = jnp.asarray(p, jnp.float64)
+    if p.ndim:
+        return kernel(*args, mode="general")
+    return jax.lax.cond(
+        _int_exponent(p - 1.0),
+        functools.partial(kernel, mode="int"),
+        functools.partial(kernel, mode="general"),
+        *args,
+    )
+
+
+def _parts(x: Array, sigma: Array, p: Array, mode: str | None = None):
     """Shared intermediates of N and dN/dx, coordinates as a list of arrays."""
     x = jnp.asarray(x, jnp.float64)
     sigma = jnp.asarray(sigma, jnp.float64)
@@ -169,7 +209,7 @@ def _parts(x: Array, sigma: Array, p: Array):
     # every m > 0, so all derivatives are exact and we never differentiate max.
     m_safe = jax.lax.stop_gradient(jnp.where(safe, m, 1.0))
     r = [jnp.where(safe, ai / m_safe, 1.0) for ai in a]
-    rp, rpm1 = _powers(tuple(r), p)  # r_i^p, r_i^(p-1)
+    rp, rpm1 = _powers(tuple(r), p, mode)  # r_i^p, r_i^(p-1)
     big_s = rp[0]
     for rpi in rp[1:]:
         big_s = big_s + rpi
@@ -194,6 +234,21 @@ def _gradient(xs, ss, safe, nan, rpm1, big_s, q):
     return jnp.stack(g, axis=-1)
 
 
+def _norm_kernel(x, sigma, p, mode=None):
+    _, _, m_safe, safe, nan, _, _, _, q = _parts(x, sigma, p, mode)
+    return _value(m_safe, safe, nan, q)
+
+
+def _grad_kernel(x, sigma, p, mode=None):
+    xs, ss, _, safe, nan, _, rpm1, big_s, q = _parts(x, sigma, p, mode)
+    return _gradient(xs, ss, safe, nan, rpm1, big_s, q)
+
+
+def _norm_and_grad_kernel(x, sigma, p, mode=None):
+    xs, ss, m_safe, safe, nan, _, rpm1, big_s, q = _parts(x, sigma, p, mode)
+    return _value(m_safe, safe, nan, q), _gradient(xs, ss, safe, nan, rpm1, big_s, q)
+
+
 def lp_norm(x: Array, sigma: Array, p: Array | float) -> Array:
     """Weighted Lp norm along the last axis, overflow-free for any p >= 1.
 
@@ -205,8 +260,7 @@ def lp_norm(x: Array, sigma: Array, p: Array | float) -> Array:
     Returns:
         N(x), shape (...). Exactly 0 at the origin, with gradient 0 there.
     """
-    _, _, m_safe, safe, nan, _, _, _, q = _parts(x, sigma, p)
-    return _value(m_safe, safe, nan, q)
+    return _by_exponent(_norm_kernel, p, x, sigma, p)
 
 
 def lp_norm_grad(x: Array, sigma: Array, p: Array | float) -> Array:
@@ -214,14 +268,12 @@ def lp_norm_grad(x: Array, sigma: Array, p: Array | float) -> Array:
 
     dN/dx_i = sign(x_i) / sigma_i * (a_i / N)^(p-1), with a_i = |x_i| / sigma_i.
     """
-    xs, ss, _, safe, nan, _, rpm1, big_s, q = _parts(x, sigma, p)
-    return _gradient(xs, ss, safe, nan, rpm1, big_s, q)
+    return _by_exponent(_grad_kernel, p, x, sigma, p)
 
 
 def lp_norm_and_grad(x: Array, sigma: Array, p: Array | float) -> tuple[Array, Array]:
     """(N(x), dN/dx) in one pass: the shared powers are computed once."""
-    xs, ss, m_safe, safe, nan, _, rpm1, big_s, q = _parts(x, sigma, p)
-    return _value(m_safe, safe, nan, q), _gradient(xs, ss, safe, nan, rpm1, big_s, q)
+    return _by_exponent(_norm_and_grad_kernel, p, x, sigma, p)
 
 
 def lp_norm_hess(x: Array, sigma: Array, p: Array | float) -> Array:

@@ -20,6 +20,7 @@ import numpy as np
 
 from .. import _config  # noqa: F401  (x64)
 from .. import _validate as V
+from .._batch import pointwise_in_blocks
 from .._pytree import build, is_concrete, pytree_dataclass
 from . import bent as _bent
 from .lp import lp_norm, lp_norm_and_grad, lp_norm_grad, lp_norm_hess
@@ -132,22 +133,22 @@ class Cuboid(Shape):
     def level(self, v: Array) -> Array:
         """||v||_(sigma, p), shape (...)."""
         V.check_last_dim("v", v, 3)
-        return lp_norm(v, self.half_lengths, self.p)
+        return pointwise_in_blocks(lambda x: lp_norm(x, self.half_lengths, self.p), v)
 
     def grad(self, v: Array) -> Array:
         """Analytic gradient of :meth:`level` (the normalised V of eqn V_regular)."""
         V.check_last_dim("v", v, 3)
-        return lp_norm_grad(v, self.half_lengths, self.p)
+        return pointwise_in_blocks(lambda x: lp_norm_grad(x, self.half_lengths, self.p), v)
 
     def hess(self, v: Array) -> Array:
         """Analytic Hessian of :meth:`level`, shape (..., 3, 3)."""
         V.check_last_dim("v", v, 3)
-        return lp_norm_hess(v, self.half_lengths, self.p)
+        return pointwise_in_blocks(lambda x: lp_norm_hess(x, self.half_lengths, self.p), v)
 
     def level_and_grad(self, v: Array) -> tuple[Array, Array]:
         """(level, grad) in one pass: the powers are shared (see :mod:`lpjax.geometry.lp`)."""
         V.check_last_dim("v", v, 3)
-        return lp_norm_and_grad(v, self.half_lengths, self.p)
+        return pointwise_in_blocks(lambda x: lp_norm_and_grad(x, self.half_lengths, self.p), v)
 
     def surface_grid(self, n: int = 24) -> Array:
         """Surface patches (6, n, n, 3): a grid on each box face projected radially."""
@@ -275,27 +276,36 @@ class BentCuboid(Shape):
     def level(self, v: Array) -> Array:
         """F(v), shape (...)."""
         V.check_last_dim("v", v, 3)
-        u = _bent.unbend(v, self.curvature)
-        return lp_norm(u, self.half_lengths, self.p)
+        return pointwise_in_blocks(
+            lambda x: lp_norm(_bent.unbend(x, self.curvature), self.half_lengths, self.p), v
+        )
 
     def grad(self, v: Array) -> Array:
         """Analytic gradient dF/dv = J^T grad N (J = dB^{-1}/dv), shape (..., 3)."""
         V.check_last_dim("v", v, 3)
-        u = _bent.unbend(v, self.curvature)
-        g = lp_norm_grad(u, self.half_lengths, self.p)
-        return _bent.unbend_jacobian_transpose_apply(v, self.curvature, g)
+
+        def kernel(x):
+            g = lp_norm_grad(_bent.unbend(x, self.curvature), self.half_lengths, self.p)
+            return _bent.unbend_jacobian_transpose_apply(x, self.curvature, g)
+
+        return pointwise_in_blocks(kernel, v)
 
     def level_and_grad(self, v: Array) -> tuple[Array, Array]:
         """(F(v), grad F(v)) in one pass over the points."""
         V.check_last_dim("v", v, 3)
-        u = _bent.unbend(v, self.curvature)
-        n, g = lp_norm_and_grad(u, self.half_lengths, self.p)
-        return n, _bent.unbend_jacobian_transpose_apply(v, self.curvature, g)
+
+        def kernel(x):
+            n, g = lp_norm_and_grad(_bent.unbend(x, self.curvature), self.half_lengths, self.p)
+            return n, _bent.unbend_jacobian_transpose_apply(x, self.curvature, g)
+
+        return pointwise_in_blocks(kernel, v)
 
     def hess(self, v: Array) -> Array:
         """Analytic Hessian J^T H_N J + sum_k dN/du_k d^2 u_k/dv^2, (..., 3, 3)."""
         V.check_last_dim("v", v, 3)
-        return _bent_hess(jnp.asarray(v, jnp.float64), self.half_lengths, self.curvature, self.p)
+        return pointwise_in_blocks(
+            lambda x: _bent_hess(x, self.half_lengths, self.curvature, self.p), v
+        )
 
     def bend(self, u: Array) -> Array:
         """Forward bend map B: unbent body coordinates (..., 3) -> robot frame."""
