@@ -370,11 +370,12 @@ def test_integer_exponent_powering_matches_exp_log_path(p):
 
 
 def _conds(jaxpr, depth=0):
-    """Depths of the cond equations of a jaxpr, sub-jaxprs included."""
+    """(depth, enclosing jaxpr) of each cond equation of a jaxpr, sub-jaxprs included;
+    depth counts the conds around it."""
     found = []
     for eqn in jaxpr.eqns:
         if eqn.primitive.name == "cond":
-            found.append(depth)
+            found.append((depth, jaxpr))
         for param in eqn.params.values():
             subs = param if isinstance(param, (tuple, list)) else (param,)
             for sub in subs:
@@ -388,12 +389,15 @@ def _conds(jaxpr, depth=0):
 def test_power_formula_is_chosen_once_around_the_whole_kernel(fn):
     """The integer / general choice of the powers is one run-time branch around the
     whole kernel (so XLA fuses each branch whole; a branch inside splits the fusion
-    and writes its operands and results to memory), with none nested in it: outside
+    and writes its operands and results to memory), with none nested in it: beside
     the branch only scalars are computed. A batch of exponents takes exp(e log r)
-    with no branch at all."""
+    with no branch at all; the derivatives keep the per-power branch."""
     pts = jnp.ones((5, 3))
-    jaxpr = jax.make_jaxpr(fn)(pts, SIGMA, 200.0).jaxpr
-    assert _conds(jaxpr) == [0]
-    outside = [e for e in jaxpr.eqns if e.primitive.name != "cond"]
-    assert all(v.aval.shape == () for e in outside for v in e.outvars), outside
+    found = _conds(jax.make_jaxpr(fn)(pts, SIGMA, 200.0).jaxpr)
+    assert [d for d, _ in found] == [0]
+    beside = [e for e in found[0][1].eqns if e.primitive.name != "cond"]
+    assert all(v.aval.shape == () for e in beside for v in e.outvars), beside
+    (cond,) = [e for e in found[0][1].eqns if e.primitive.name == "cond"]
+    for branch in cond.params["branches"]:  # the kernel from |x_i| and max_i on
+        assert {"abs", "max"} <= {e.primitive.name for e in branch.jaxpr.eqns}
     assert _conds(jax.make_jaxpr(fn)(pts, SIGMA, jnp.full(5, 200.0)).jaxpr) == []

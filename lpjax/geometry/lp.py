@@ -47,10 +47,12 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import _config  # noqa: F401  (x64)
 from .. import _fastmath as _fm
 from .._batch import broadcast_batch
+from .._pytree import is_concrete
 
 Array = jax.Array
 
@@ -171,11 +173,16 @@ def _powers_jvp(mode, primals, tangents):
 def _by_exponent(kernel, p: Array, *args):
     """``kernel(*args, mode=...)`` with the power formula chosen once for the kernel.
 
-    A scalar p gets one run-time branch around the whole kernel, so no branch
-    inside it splits its fusions; a batch of exponents takes exp(e log r).
+    A traced scalar p gets one run-time branch around the whole kernel, so no
+    branch inside it splits its fusions; a batch of exponents takes exp(e log r); a
+    concrete p (eager calls) is tested here.
     Under ``vmap`` over exponents the branch becomes a select of both (correct, and
     the price of batching a branch).
     """
+    if is_concrete(p):  # eager: choose here, no branch program to compile
+        e = np.asarray(p, np.float64) - 1.0
+        whole = e.ndim == 0 and e == np.round(e) and 0 <= e < 2.0**_INT_BITS
+        return kernel(*args, mode="int" if whole else "general")
     p = jnp.asarray(p, jnp.float64)
     if p.ndim:
         return kernel(*args, mode="general")
@@ -234,6 +241,30 @@ def _gradient(xs, ss, safe, nan, rpm1, big_s, q):
     return jnp.stack(g, axis=-1)
 
 
+def _primal_hoisted(kernel):
+    """``kernel`` (x, sigma, p, mode) as f(x, sigma, p) whose value takes the power
+    formula once around the whole kernel (:func:`_by_exponent`) and whose
+    derivatives are those of ``kernel`` with the per-power branch (mode None).
+
+    Differentiating the hoisted branch would put the whole kernel's derivative
+    into both branches: compiling ``jax.hessian`` of a level took 2-4x as long.
+    """
+
+    @jax.custom_jvp
+    def f(x, sigma, p):
+        return _by_exponent(kernel, p, x, sigma, p)
+
+    @f.defjvp
+    def f_jvp(primals, tangents):
+        return jax.jvp(functools.partial(kernel, mode=None), primals, tangents)
+
+    def call(x, sigma, p):
+        as64 = functools.partial(jnp.asarray, dtype=jnp.float64)
+        return f(as64(x), as64(sigma), as64(p))
+
+    return call
+
+
 def _norm_kernel(x, sigma, p, mode=None):
     _, _, m_safe, safe, nan, _, _, _, q = _parts(x, sigma, p, mode)
     return _value(m_safe, safe, nan, q)
@@ -249,6 +280,11 @@ def _norm_and_grad_kernel(x, sigma, p, mode=None):
     return _value(m_safe, safe, nan, q), _gradient(xs, ss, safe, nan, rpm1, big_s, q)
 
 
+_norm = _primal_hoisted(_norm_kernel)
+_grad = _primal_hoisted(_grad_kernel)
+_norm_and_grad = _primal_hoisted(_norm_and_grad_kernel)
+
+
 def lp_norm(x: Array, sigma: Array, p: Array | float) -> Array:
     """Weighted Lp norm along the last axis, overflow-free for any p >= 1.
 
@@ -260,7 +296,7 @@ def lp_norm(x: Array, sigma: Array, p: Array | float) -> Array:
     Returns:
         N(x), shape (...). Exactly 0 at the origin, with gradient 0 there.
     """
-    return _by_exponent(_norm_kernel, p, x, sigma, p)
+    return _norm(x, sigma, p)
 
 
 def lp_norm_grad(x: Array, sigma: Array, p: Array | float) -> Array:
@@ -268,12 +304,12 @@ def lp_norm_grad(x: Array, sigma: Array, p: Array | float) -> Array:
 
     dN/dx_i = sign(x_i) / sigma_i * (a_i / N)^(p-1), with a_i = |x_i| / sigma_i.
     """
-    return _by_exponent(_grad_kernel, p, x, sigma, p)
+    return _grad(x, sigma, p)
 
 
 def lp_norm_and_grad(x: Array, sigma: Array, p: Array | float) -> tuple[Array, Array]:
     """(N(x), dN/dx) in one pass: the shared powers are computed once."""
-    return _by_exponent(_norm_and_grad_kernel, p, x, sigma, p)
+    return _norm_and_grad(x, sigma, p)
 
 
 def lp_norm_hess(x: Array, sigma: Array, p: Array | float) -> Array:
