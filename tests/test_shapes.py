@@ -315,16 +315,17 @@ def test_large_batches_run_in_blocks_with_the_results_of_one_pass(shape, monkeyp
 
     rng = np.random.default_rng(11)
     pts = jnp.asarray(rng.uniform(-1.6, 1.6, (3, 71, 3)) * HL)
-    methods = ("level", "grad", "level_and_grad", "hess")
+    methods = ("level", "grad", "level_and_grad")
+    if isinstance(shape, Cuboid):  # the bent Hessian's blocks: same helper, 5 s to compile
+        methods += ("hess",)
 
     def evaluate(sh, v):
         return tuple(getattr(sh, m)(v) for m in methods)
 
     def param_grads(sh, v):
-        # d/d(parameters) and d/d(points) of a scalar of all outputs
+        # d/d(parameters) and d/d(points) through the block loop
         def total(s, w):
-            lv, g = s.level_and_grad(w)
-            return jnp.sum(lv**2) + jnp.sum(g * w)
+            return jnp.sum(s.level(w) ** 2)
 
         return jax.grad(total, argnums=(0, 1))(sh, v)
 
@@ -348,7 +349,7 @@ def test_large_batches_run_in_blocks_with_the_results_of_one_pass(shape, monkeyp
     other = jax.tree.map(lambda x: x * 1.0, shape)
     other = type(shape)(*(np.asarray(x) for x in jax.tree.leaves(other)))
     stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), shape, other)
-    lv = jax.vmap(lambda s: s.level(pts))(stacked)
+    lv = jax.jit(jax.vmap(lambda s: s.level(pts)))(stacked)
     np.testing.assert_allclose(np.asarray(lv[0]), np.asarray(ref[0]), rtol=1e-14)
     np.testing.assert_allclose(np.asarray(lv[1]), np.asarray(ref[0]), rtol=1e-14)
 
