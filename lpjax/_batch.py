@@ -78,7 +78,12 @@ def blocks_in_place(
 POINT_BLOCK = 50_000
 
 
-def pointwise_in_blocks(kernel: Callable[[Any], Any], v: Any, block: int | None = None) -> Any:
+def pointwise_in_blocks(
+    kernel: Callable[[Any], Any],
+    v: Any,
+    block: int | None = None,
+    block_kernel: Callable[[Any], Any] | None = None,
+) -> Any:
     """``kernel(v)`` for a pointwise kernel, evaluated block by block for large batches.
 
     ``v`` is (..., k); ``kernel`` maps (m, k) points to an array or a tuple of arrays
@@ -87,7 +92,8 @@ def pointwise_in_blocks(kernel: Callable[[Any], Any], v: Any, block: int | None 
     time), the flattened points run through :func:`blocks_in_place` in blocks of
     ``block``; the last block is shifted back to end at the last point, so it
     overlaps its neighbour instead of being padded (no copy of the input).
-    Smaller batches call ``kernel`` once.
+    Smaller batches call ``kernel`` once. ``block_kernel`` (default ``kernel``), the
+    same function compiled differently, serves the blocks.
 
     Why: XLA:CPU does not fuse a level + gradient kernel into one loop; it writes
     each intermediate to memory, which for 10^6 points meant 50-100 MB of fresh
@@ -100,6 +106,7 @@ def pointwise_in_blocks(kernel: Callable[[Any], Any], v: Any, block: int | None 
     n = math.prod(batch)
     if n < 2 * block:
         return kernel(v)
+    kernel = kernel if block_kernel is None else block_kernel
     flat = v.reshape(n, v.shape[-1])
     one = jax.eval_shape(kernel, jax.ShapeDtypeStruct((block, v.shape[-1]), v.dtype))
     outs = blocks_in_place(

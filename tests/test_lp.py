@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 import lpjax  # noqa: F401  (x64)
-from lpjax.geometry import lp_norm, lp_norm_and_grad, lp_norm_grad, lp_norm_hess, paper
+from lpjax.geometry import lp, lp_norm, lp_norm_and_grad, lp_norm_grad, lp_norm_hess, paper
 
 EPS = float(np.finfo(np.float64).eps)
 CTX = decimal.Context(prec=60, Emax=decimal.MAX_EMAX, Emin=decimal.MIN_EMIN)
@@ -385,13 +385,23 @@ def _conds(jaxpr, depth=0):
     return found
 
 
-@pytest.mark.parametrize("fn", [lp_norm, lp_norm_grad, lp_norm_and_grad])
+@pytest.mark.parametrize(
+    "fn", [lp.norm_hoisted, lp.grad_hoisted, lp.norm_and_grad_hoisted], ids=["n", "g", "ng"]
+)
 def test_power_formula_is_chosen_once_around_the_whole_kernel(fn):
-    """The integer / general choice of the powers is one run-time branch around the
-    whole kernel (so XLA fuses each branch whole; a branch inside splits the fusion
-    and writes its operands and results to memory), with none nested in it: beside
-    the branch only scalars are computed. A batch of exponents takes exp(e log r)
-    with no branch at all; the derivatives keep the per-power branch."""
+    """In the kernels of large batches (the shape methods' blocks) the integer /
+    general choice of the powers is one run-time branch around the whole kernel (a
+    branch inside splits XLA's fusion and writes its operands and results to
+    memory), with none nested in it: beside the branch only scalars are computed. A
+    batch of exponents takes exp(e log r) with no branch at all. Values equal the
+    public functions' (which keep the per-power branch: faster to compile)."""
+    pts = jnp.asarray(np.random.default_rng(3).standard_normal((40, 3)))
+    public = {lp.norm_hoisted: lp_norm, lp.grad_hoisted: lp_norm_grad}
+    ref = public.get(fn, lp_norm_and_grad)
+    for p in (200.0, 7.5):
+        for a, b in zip(jax.tree.leaves(jax.jit(fn)(pts, SIGMA, p)),
+                        jax.tree.leaves(ref(pts, SIGMA, p)), strict=True):  # fmt: skip
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-15, atol=1e-300)
     pts = jnp.ones((5, 3))
     found = _conds(jax.make_jaxpr(fn)(pts, SIGMA, 200.0).jaxpr)
     assert [d for d, _ in found] == [0]

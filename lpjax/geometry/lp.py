@@ -175,11 +175,11 @@ def _by_exponent(kernel, p: Array, *args):
 
     A traced scalar p gets one run-time branch around the whole kernel, so no
     branch inside it splits its fusions; a batch of exponents takes exp(e log r); a
-    concrete p (eager calls) is tested here.
+    concrete p is tested here, in Python.
     Under ``vmap`` over exponents the branch becomes a select of both (correct, and
     the price of batching a branch).
     """
-    if is_concrete(p):  # eager: choose here, no branch program to compile
+    if is_concrete(p):  # known exponent: choose here
         e = np.asarray(p, np.float64) - 1.0
         whole = e.ndim == 0 and e == np.round(e) and 0 <= e < 2.0**_INT_BITS
         return kernel(*args, mode="int" if whole else "general")
@@ -280,9 +280,13 @@ def _norm_and_grad_kernel(x, sigma, p, mode=None):
     return _value(m_safe, safe, nan, q), _gradient(xs, ss, safe, nan, rpm1, big_s, q)
 
 
-_norm = _primal_hoisted(_norm_kernel)
-_grad = _primal_hoisted(_grad_kernel)
-_norm_and_grad = _primal_hoisted(_norm_and_grad_kernel)
+# The kernels of the shape methods' large batches (lpjax._batch.pointwise_in_blocks):
+# the power branch taken once per block. Small batches and direct calls keep the
+# per-power branch, whose programs compile faster (two whole-kernel branches made the
+# geometry tests' compilation 15-25 % slower).
+norm_hoisted = _primal_hoisted(_norm_kernel)
+grad_hoisted = _primal_hoisted(_grad_kernel)
+norm_and_grad_hoisted = _primal_hoisted(_norm_and_grad_kernel)
 
 
 def lp_norm(x: Array, sigma: Array, p: Array | float) -> Array:
@@ -296,7 +300,7 @@ def lp_norm(x: Array, sigma: Array, p: Array | float) -> Array:
     Returns:
         N(x), shape (...). Exactly 0 at the origin, with gradient 0 there.
     """
-    return _norm(x, sigma, p)
+    return _norm_kernel(x, sigma, p)
 
 
 def lp_norm_grad(x: Array, sigma: Array, p: Array | float) -> Array:
@@ -304,12 +308,12 @@ def lp_norm_grad(x: Array, sigma: Array, p: Array | float) -> Array:
 
     dN/dx_i = sign(x_i) / sigma_i * (a_i / N)^(p-1), with a_i = |x_i| / sigma_i.
     """
-    return _grad(x, sigma, p)
+    return _grad_kernel(x, sigma, p)
 
 
 def lp_norm_and_grad(x: Array, sigma: Array, p: Array | float) -> tuple[Array, Array]:
     """(N(x), dN/dx) in one pass: the shared powers are computed once."""
-    return _norm_and_grad(x, sigma, p)
+    return _norm_and_grad_kernel(x, sigma, p)
 
 
 def lp_norm_hess(x: Array, sigma: Array, p: Array | float) -> Array:

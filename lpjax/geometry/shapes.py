@@ -12,6 +12,7 @@ allowed range); objects rebuilt by JAX transformations skip validation.
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import Any
 
 import jax
@@ -23,6 +24,7 @@ from .. import _validate as V
 from .._batch import pointwise_in_blocks
 from .._pytree import build, is_concrete, pytree_dataclass
 from . import bent as _bent
+from . import lp as _lp
 from .lp import lp_norm, lp_norm_and_grad, lp_norm_grad, lp_norm_hess
 
 Array = jax.Array
@@ -133,12 +135,20 @@ class Cuboid(Shape):
     def level(self, v: Array) -> Array:
         """||v||_(sigma, p), shape (...)."""
         V.check_last_dim("v", v, 3)
-        return pointwise_in_blocks(lambda x: lp_norm(x, self.half_lengths, self.p), v)
+        sigma, p = self.half_lengths, self.p
+        return pointwise_in_blocks(
+            lambda x: lp_norm(x, sigma, p), v, block_kernel=lambda x: _lp.norm_hoisted(x, sigma, p)
+        )
 
     def grad(self, v: Array) -> Array:
         """Analytic gradient of :meth:`level` (the normalised V of eqn V_regular)."""
         V.check_last_dim("v", v, 3)
-        return pointwise_in_blocks(lambda x: lp_norm_grad(x, self.half_lengths, self.p), v)
+        sigma, p = self.half_lengths, self.p
+        return pointwise_in_blocks(
+            lambda x: lp_norm_grad(x, sigma, p),
+            v,
+            block_kernel=lambda x: _lp.grad_hoisted(x, sigma, p),
+        )
 
     def hess(self, v: Array) -> Array:
         """Analytic Hessian of :meth:`level`, shape (..., 3, 3)."""
@@ -148,7 +158,12 @@ class Cuboid(Shape):
     def level_and_grad(self, v: Array) -> tuple[Array, Array]:
         """(level, grad) in one pass: the powers are shared (see :mod:`lpjax.geometry.lp`)."""
         V.check_last_dim("v", v, 3)
-        return pointwise_in_blocks(lambda x: lp_norm_and_grad(x, self.half_lengths, self.p), v)
+        sigma, p = self.half_lengths, self.p
+        return pointwise_in_blocks(
+            lambda x: lp_norm_and_grad(x, sigma, p),
+            v,
+            block_kernel=lambda x: _lp.norm_and_grad_hoisted(x, sigma, p),
+        )
 
     def surface_grid(self, n: int = 24) -> Array:
         """Surface patches (6, n, n, 3): a grid on each box face projected radially."""
@@ -276,29 +291,32 @@ class BentCuboid(Shape):
     def level(self, v: Array) -> Array:
         """F(v), shape (...)."""
         V.check_last_dim("v", v, 3)
-        return pointwise_in_blocks(
-            lambda x: lp_norm(_bent.unbend(x, self.curvature), self.half_lengths, self.p), v
-        )
+
+        def kernel(x, norm=lp_norm):
+            return norm(_bent.unbend(x, self.curvature), self.half_lengths, self.p)
+
+        return pointwise_in_blocks(kernel, v, block_kernel=partial(kernel, norm=_lp.norm_hoisted))
 
     def grad(self, v: Array) -> Array:
         """Analytic gradient dF/dv = J^T grad N (J = dB^{-1}/dv), shape (..., 3)."""
         V.check_last_dim("v", v, 3)
 
-        def kernel(x):
-            g = lp_norm_grad(_bent.unbend(x, self.curvature), self.half_lengths, self.p)
+        def kernel(x, grad=lp_norm_grad):
+            g = grad(_bent.unbend(x, self.curvature), self.half_lengths, self.p)
             return _bent.unbend_jacobian_transpose_apply(x, self.curvature, g)
 
-        return pointwise_in_blocks(kernel, v)
+        return pointwise_in_blocks(kernel, v, block_kernel=partial(kernel, grad=_lp.grad_hoisted))
 
     def level_and_grad(self, v: Array) -> tuple[Array, Array]:
         """(F(v), grad F(v)) in one pass over the points."""
         V.check_last_dim("v", v, 3)
 
-        def kernel(x):
-            n, g = lp_norm_and_grad(_bent.unbend(x, self.curvature), self.half_lengths, self.p)
+        def kernel(x, both=lp_norm_and_grad):
+            n, g = both(_bent.unbend(x, self.curvature), self.half_lengths, self.p)
             return n, _bent.unbend_jacobian_transpose_apply(x, self.curvature, g)
 
-        return pointwise_in_blocks(kernel, v)
+        hoisted = partial(kernel, both=_lp.norm_and_grad_hoisted)
+        return pointwise_in_blocks(kernel, v, block_kernel=hoisted)
 
     def hess(self, v: Array) -> Array:
         """Analytic Hessian J^T H_N J + sum_k dN/du_k d^2 u_k/dv^2, (..., 3, 3)."""
