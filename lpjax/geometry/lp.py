@@ -29,8 +29,9 @@ call, 1.7x slower on 3e6 numbers; the fast log made the level + gradient at
 p = 200.5 1.1-1.3x faster, benchmarks/geometry.py on an idle machine). For a scalar
 integer exponent (the paper's even p) r_i^(p-1) is formed by repeated squaring
 instead (ten multiplications, no log or exp; still faster than the general path
-with the fast log); the test for an integer exponent is one run-time branch around
-the whole kernel (:func:`_by_exponent`). Zero
+with the fast log); the test for an integer exponent is a run-time branch per power,
+and one around the whole kernel in the kernels of the shape methods' large batches
+(:func:`_by_exponent`, ``norm_hoisted`` and its siblings). Zero
 coordinates are guarded with a double where (no log 0 is formed), and the powers
 carry a custom JVP written with powers (d r^e = e r^(e-1) dr + r^e log r de), so
 derivatives in x, sigma and p are exact, finite and well scaled to every order.
@@ -105,8 +106,8 @@ def _power_general(rs: Arrays, e: Array) -> Arrays:
 # or None: chosen at run time by a branch on the scalar exponent. XLA writes the
 # operands and results of a branch to memory instead of fusing them with their
 # neighbours (here the r_i and r_i^(p-1), six arrays the size of the batch), so the
-# public functions branch once, around the whole kernel (:func:`_by_exponent`), and
-# pass the choice down.
+# kernels of large batches branch once, around the whole kernel (:func:`_by_exponent`),
+# and pass the choice down.
 def _int_exponent(e: Array) -> Array:
     """True where repeated squaring computes r^e: e an integer in [0, 2^_INT_BITS)."""
     return (e == jnp.round(e)) & (e >= 0) & (e < 2.0**_INT_BITS)
