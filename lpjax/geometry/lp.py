@@ -48,12 +48,10 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .. import _config  # noqa: F401  (x64)
 from .. import _fastmath as _fm
 from .._batch import broadcast_batch
-from .._pytree import is_concrete
 
 Array = jax.Array
 
@@ -174,16 +172,11 @@ def _powers_jvp(mode, primals, tangents):
 def _by_exponent(kernel, p: Array, *args):
     """``kernel(*args, mode=...)`` with the power formula chosen once for the kernel.
 
-    A traced scalar p gets one run-time branch around the whole kernel, so no
-    branch inside it splits its fusions; a batch of exponents takes exp(e log r); a
-    concrete p is tested here, in Python.
-    Under ``vmap`` over exponents the branch becomes a select of both (correct, and
-    the price of batching a branch).
+    A scalar p gets one run-time branch around the whole kernel, so no branch
+    inside it splits its fusions; a batch of exponents takes exp(e log r). Under
+    ``vmap`` over exponents the branch becomes a select of both (correct, and the
+    price of batching a branch).
     """
-    if is_concrete(p):  # known exponent: choose here
-        e = np.asarray(p, np.float64) - 1.0
-        whole = e.ndim == 0 and e == np.round(e) and 0 <= e < 2.0**_INT_BITS
-        return kernel(*args, mode="int" if whole else "general")
     p = jnp.asarray(p, jnp.float64)
     if p.ndim:
         return kernel(*args, mode="general")

@@ -132,38 +132,29 @@ class Cuboid(Shape):
     def curvature(self) -> Array:
         return jnp.zeros((), dtype=jnp.float64)
 
-    def level(self, v: Array) -> Array:
-        """||v||_(sigma, p), shape (...)."""
+    def _in_blocks(self, v: Array, kernel, block_kernel=None):
+        """``kernel(v, sigma, p)`` by :func:`pointwise_in_blocks` (``block_kernel``
+        for the blocks of large batches)."""
         V.check_last_dim("v", v, 3)
         sigma, p = self.half_lengths, self.p
-        return pointwise_in_blocks(
-            lambda x: lp_norm(x, sigma, p), v, block_kernel=lambda x: _lp.norm_hoisted(x, sigma, p)
-        )
+        blocks = None if block_kernel is None else (lambda x: block_kernel(x, sigma, p))
+        return pointwise_in_blocks(lambda x: kernel(x, sigma, p), v, block_kernel=blocks)
+
+    def level(self, v: Array) -> Array:
+        """||v||_(sigma, p), shape (...)."""
+        return self._in_blocks(v, lp_norm, _lp.norm_hoisted)
 
     def grad(self, v: Array) -> Array:
         """Analytic gradient of :meth:`level` (the normalised V of eqn V_regular)."""
-        V.check_last_dim("v", v, 3)
-        sigma, p = self.half_lengths, self.p
-        return pointwise_in_blocks(
-            lambda x: lp_norm_grad(x, sigma, p),
-            v,
-            block_kernel=lambda x: _lp.grad_hoisted(x, sigma, p),
-        )
+        return self._in_blocks(v, lp_norm_grad, _lp.grad_hoisted)
 
     def hess(self, v: Array) -> Array:
         """Analytic Hessian of :meth:`level`, shape (..., 3, 3)."""
-        V.check_last_dim("v", v, 3)
-        return pointwise_in_blocks(lambda x: lp_norm_hess(x, self.half_lengths, self.p), v)
+        return self._in_blocks(v, lp_norm_hess)
 
     def level_and_grad(self, v: Array) -> tuple[Array, Array]:
         """(level, grad) in one pass: the powers are shared (see :mod:`lpjax.geometry.lp`)."""
-        V.check_last_dim("v", v, 3)
-        sigma, p = self.half_lengths, self.p
-        return pointwise_in_blocks(
-            lambda x: lp_norm_and_grad(x, sigma, p),
-            v,
-            block_kernel=lambda x: _lp.norm_and_grad_hoisted(x, sigma, p),
-        )
+        return self._in_blocks(v, lp_norm_and_grad, _lp.norm_and_grad_hoisted)
 
     def surface_grid(self, n: int = 24) -> Array:
         """Surface patches (6, n, n, 3): a grid on each box face projected radially."""
