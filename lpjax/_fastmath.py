@@ -76,6 +76,8 @@ def _small_int_to_float(k: Array) -> Array:
     return jax.lax.bitcast_convert_type(k | _TWO52_BITS, jnp.float64) - _TWO52
 
 
+# Traced once per argument signature (jax.jit; see lpjax/collision/_kernels.py).
+@jax.jit
 def _log_impl(x: Array) -> Array:
     # Classify by the bits alone: XLA:CPU flushes subnormal operands of float
     # arithmetic and comparisons to zero, so x > 0 is False for a subnormal x.
@@ -129,6 +131,7 @@ def _atan_unit(t: Array) -> tuple[Array, Array]:
     return hi, small + lo
 
 
+@jax.jit
 def _atan2_impl(y: Array, x: Array) -> Array:
     ax, ay = jnp.abs(x), jnp.abs(y)
     swap = ay > ax

@@ -81,6 +81,8 @@ def _quat_to_matrix1(q: Array) -> Array:
 _quat_to_matrix = vectorize(_quat_to_matrix1, "(n)->(m,m)")
 
 
+# Traced once per argument signature (jax.jit; see lpjax/collision/_kernels.py).
+@jax.jit
 def quat_to_matrix(q: Array) -> Array:
     """Rotation matrix (..., 3, 3) of unit quaternions (..., 4)."""
     return _quat_to_matrix(jnp.asarray(q, jnp.float64))
@@ -140,6 +142,7 @@ def axis_angle_to_quat(axis: Array, angle: Array) -> Array:
     return jnp.concatenate([jnp.cos(half), jnp.sin(half) * unit], axis=-1)
 
 
+@jax.jit
 def quat_rotate(q: Array, v: Array) -> Array:
     """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
     q, v = broadcast_batch([jnp.asarray(q, jnp.float64), jnp.asarray(v, jnp.float64)], [1, 1])

@@ -23,6 +23,16 @@ or ``0 / 0`` is formed (the "double where" of STYLE.md); the floored terms are
 limit at p = 2.
 
 Every function takes one point (3,) (or one pose) and is written to be vmapped.
+
+Trace once: the kernels here, and those of the solver, the bend map, the Lp norm,
+the fast log / atan2, the rotations and the spline evaluation, are wrapped in
+``jax.jit``. Inside a traced program a jitted call is one equation, traced once per
+argument signature and batched once per ``vmap`` (JAX caches both), instead of its
+few hundred elementwise operations traced, and batched, again at every call site;
+XLA inlines the calls before fusing, so the compiled program runs as before. The
+bent clearance program traced in 8.3 s before (1.7 s after), its ``jax.jacfwd`` in
+about 14 s (6 s): tracing is paid in every process, the persistent compilation
+cache does not save it.
 """
 
 from __future__ import annotations
@@ -72,6 +82,7 @@ def dot(x: Array, y: Array) -> Array:
     return jnp.sum(x * y, axis=-1)
 
 
+@jax.jit
 def _logs(x: Array, sigma: Array, p: Array):
     a = jnp.abs(x) / sigma
     m = jnp.max(a)
@@ -84,12 +95,14 @@ def _logs(x: Array, sigma: Array, p: Array):
     return a, m_s, safe, la, ls
 
 
+@jax.jit
 def lp_value(x: Array, sigma: Array, p: Array) -> Array:
     """N(x) = ||x||_(sigma, p); 0 at the origin."""
     _, m_s, safe, _, ls = _logs(x, sigma, p)
     return jnp.where(safe, m_s * jnp.exp(ls / p), 0.0)
 
 
+@jax.jit
 def lp_value_grad(x: Array, sigma: Array, p: Array) -> tuple[Array, Array]:
     """(N, grad N); grad is bounded (|dN/dx_i| <= 1/sigma_i) and 0 at the origin."""
     _, m_s, safe, la, ls = _logs(x, sigma, p)
@@ -98,6 +111,7 @@ def lp_value_grad(x: Array, sigma: Array, p: Array) -> tuple[Array, Array]:
     return n, jnp.where(safe, g, 0.0)
 
 
+@jax.jit
 def lp_all(x: Array, sigma: Array, p: Array) -> tuple[Array, Array, Array]:
     """(N, grad N, Hessian N) in one pass (module docstring). Hessian 0 at the origin."""
     _, m_s, safe, la, ls = _logs(x, sigma, p)
@@ -113,6 +127,7 @@ def lp_all(x: Array, sigma: Array, p: Array) -> tuple[Array, Array, Array]:
     return n, jnp.where(safe, g, 0.0), jnp.where(safe, h, 0.0)
 
 
+@jax.jit
 def bent_value_grad(v: Array, sigma: Array, kappa: Array, p: Array) -> tuple[Array, Array]:
     """(F, grad F) of the bent body: F = N(B^{-1}(v)), grad F = J^T grad N, J = dB^{-1}/dv."""
     u = _bent.unbend(v, kappa)

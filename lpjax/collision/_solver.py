@@ -76,6 +76,8 @@ TOL = 1e-10  # residual norm counted as converged (residuals are O(1)-scaled)
 
 
 # ----------------------------------------------------------------------------- the chart
+# Traced once per argument signature (jax.jit; see lpjax/collision/_kernels.py).
+@jax.jit
 def curve_consts(p: Array) -> tuple[Array, Array]:
     """(a0, m0) of the hockey-stick chart; a0 = 1 at p = 2 (the curve is then a = m)."""
     big = p > 2.0 + 1e-9
@@ -85,6 +87,7 @@ def curve_consts(p: Array) -> tuple[Array, Array]:
     return a0, m0
 
 
+@jax.jit
 def curve(y: Array, p: Array, a0: Array, m0: Array):
     """Chart y -> (sign, a, m, da/d|y|, dm/d|y|), elementwise. One log and one exp."""
     s = jnp.where(y < 0, -1.0, 1.0)
@@ -101,6 +104,7 @@ def curve(y: Array, p: Array, a0: Array, m0: Array):
     return s, a, m, da, dm
 
 
+@jax.jit
 def curve_inv(a: Array, p: Array, a0: Array, m0: Array) -> Array:
     """|y| of a normalised coordinate a >= 0 (inverse of :func:`curve` on the stick)."""
     m = jnp.exp((p - 1.0) * _fm.log(jnp.maximum(a, K._FLOOR)))
@@ -108,6 +112,7 @@ def curve_inv(a: Array, p: Array, a0: Array, m0: Array) -> Array:
 
 
 # ----------------------------------------------------------------------------- linear algebra
+@jax.jit(static_argnames=("barrier",))
 def solve_dense(m: list[list[Array]], r: list[Array], barrier: bool = True) -> list[Array]:
     """Solve M x = r (small, unrolled) by Gaussian elimination with partial pivoting.
 
@@ -198,6 +203,7 @@ def _unit(v: Array) -> tuple[Array, Array]:
     return v / jnp.where(ok, n, 1.0)[..., None], ok
 
 
+@jax.jit
 def seed_directions(a: Array) -> tuple[Array, Array]:
     """The 30 candidate contact normals (obstacle frame) of the box dual, (30, 3), valid mask."""
     eye = jnp.eye(3, dtype=a.dtype)
@@ -207,6 +213,7 @@ def seed_directions(a: Array) -> tuple[Array, Array]:
     return jnp.concatenate([d, -d]), jnp.concatenate([ok, ok])
 
 
+@jax.jit
 def box_dual(a: Array, b: Array, s_r: Array, s_o: Array, d: Array, ok: Array) -> Array:
     """phi(d) = (d.b - h_r(-A^T d)) / h_o(d) with box support functions, (30,)."""
     h_r = jnp.sum(s_r[None, :] * jnp.abs(K.mm(d, a)), axis=-1)  # rows: A^T d
@@ -215,6 +222,7 @@ def box_dual(a: Array, b: Array, s_r: Array, s_o: Array, d: Array, ok: Array) ->
     return jnp.where(ok, phi, -jnp.inf)
 
 
+@jax.jit
 def lp_support(c: Array, sigma: Array, p: Array) -> Array:
     """Point of the unit Lp surface whose outward normal is along c (closed form).
 
@@ -226,6 +234,7 @@ def lp_support(c: Array, sigma: Array, p: Array) -> Array:
 
 
 # ----------------------------------------------------------------------------- Newton
+@jax.jit(static_argnames=("bent",))
 def _step(x, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent):
     """One Newton step on the contact system, by structured elimination.
 
@@ -342,6 +351,7 @@ def _newton(x, args, iters):
     return x, u, v, rnorm, count
 
 
+@jax.jit
 def _gauss_seidel(u, wt, t, a, b, s_r, p_r, kappa_r, s_o, p_o, a0r, a0o):
     """Bent seeds: take the free coordinates of each support point from the other body.
 
@@ -362,6 +372,7 @@ def _gauss_seidel(u, wt, t, a, b, s_r, p_r, kappa_r, s_o, p_o, a0r, a0o):
     return u, wt
 
 
+@jax.jit(static_argnames=("bent", "refine"))
 def _seed_state(u, wt, t, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent, refine=True):
     a0r, m0r, a0o, m0o = consts
     if bent and refine:

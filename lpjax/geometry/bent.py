@@ -47,6 +47,8 @@ _SERIES = 1e-2
 _KAPPA_SERIES = 0.05
 
 
+# Traced once per argument signature (jax.jit; see lpjax/collision/_kernels.py).
+@jax.jit
 def atan_over(t: Array) -> Array:
     """atan(t) / t, smooth at t = 0 (Taylor branch with a double-where guard)."""
     small = jnp.abs(t) < _SERIES
@@ -56,6 +58,7 @@ def atan_over(t: Array) -> Array:
     return jnp.where(small, series, jnp.arctan(ts) / ts)
 
 
+@jax.jit
 def sin_over(t: Array) -> Array:
     """sin(t) / t, smooth at t = 0."""
     small = jnp.abs(t) < _SERIES
@@ -70,6 +73,7 @@ def _rows(*rows: list[Array]) -> Array:
     return jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
 
 
+@jax.jit
 def bend(u: Array, kappa: Array) -> Array:
     """B(u): unbent body coordinates -> bent robot-frame point. Smooth in kappa."""
     u = jnp.asarray(u, jnp.float64)
@@ -83,6 +87,7 @@ def bend(u: Array, kappa: Array) -> Array:
     return jnp.stack([x, y, uz], axis=-1)
 
 
+@jax.jit
 def bend_jacobian(u: Array, kappa: Array) -> Array:
     """dB/du (..., 3, 3): the corrected paper's Q-bar (eqn QSE3), det = -(1 + kappa u_y).
 
@@ -98,6 +103,7 @@ def bend_jacobian(u: Array, kappa: Array) -> Array:
     return _rows([-r * c, -s, zero], [-r * s, c, zero], [zero, zero, one])
 
 
+@jax.jit
 def _polar_xy(x: Array, y: Array, kappa: Array) -> tuple[Array, Array, Array]:
     """a = 1 + kappa y, b = -kappa x and R_T = sqrt(a^2 + b^2), overflow-free.
 
@@ -150,6 +156,7 @@ def unbend(v: Array, kappa: Array) -> Array:
     return jnp.stack([big_x, big_y, v[..., 2]], axis=-1)
 
 
+@jax.jit
 def unbend_xy(x: Array, y: Array, kappa: Array) -> tuple[Array, Array]:
     """(X, Y) of :func:`unbend` from the coordinate arrays x, y (structure of arrays:
     any broadcasting shapes, no (..., 3) axis), with the same branches; u_z = z."""
@@ -210,12 +217,14 @@ def _ratios(v: Array, kappa: Array) -> tuple[Array, Array, Array]:
     return ratios_xy(v[..., 0], v[..., 1], kappa)
 
 
+@jax.jit
 def ratios_xy(x: Array, y: Array, kappa: Array) -> tuple[Array, Array, Array]:
     """:func:`_ratios` from the coordinate arrays x, y (structure of arrays)."""
     a, _, r = _polar_xy(x, y, kappa)
     return a / r, kappa * x / r, r
 
 
+@jax.jit
 def unbend_jacobian(v: Array, kappa: Array) -> Array:
     """d(B^{-1})/dv (..., 3, 3) in closed form: the inverse of the bend Jacobian.
 
@@ -232,6 +241,7 @@ def unbend_jacobian(v: Array, kappa: Array) -> Array:
     return _rows([-ca / r, cb / r, zero], [cb, ca, zero], [zero, zero, one])
 
 
+@jax.jit
 def unbend_jacobian_transpose_apply(v: Array, kappa: Array, g: Array) -> Array:
     """J^T g with J = d(B^{-1})/dv, elementwise (no 3 x 3 matrices formed), (..., 3).
 
@@ -242,6 +252,7 @@ def unbend_jacobian_transpose_apply(v: Array, kappa: Array, g: Array) -> Array:
     return jnp.stack([-gx * ca / r + gy * cb, gx * cb / r + gy * ca, gz], axis=-1)
 
 
+@jax.jit
 def unbend_hessian(v: Array, kappa: Array) -> Array:
     """Second derivatives d^2(B^{-1})_k / dv_i dv_j, shape (..., 3, 3, 3) [k, i, j].
 

@@ -62,6 +62,8 @@ Array = jax.Array
 Arrays = tuple[Array, ...]
 
 
+# Traced once per argument signature (jax.jit; see lpjax/collision/_kernels.py).
+@jax.jit
 def _power1(r: Array, e: Array) -> Array:
     """r^e = exp(e log r) for r >= 0, with the limits at r = 0 (0, 1 or inf)."""
     pos = r > 0
@@ -69,6 +71,7 @@ def _power1(r: Array, e: Array) -> Array:
     return jnp.where(pos, power, jnp.where(e > 0, 0.0, jnp.where(e == 0, 1.0, jnp.inf)))
 
 
+@jax.jit
 def _log_r(r: Array) -> Array:
     """log r where r > 0, and 0 at r = 0 (where r^e log r -> 0 multiplies it)."""
     pos = r > 0
@@ -82,6 +85,7 @@ def _log_r(r: Array) -> Array:
 _INT_BITS = 10
 
 
+@jax.jit
 def _power_int(rs: Arrays, e: Array) -> Arrays:
     k = e.astype(jnp.int32)
     out = []
@@ -96,6 +100,7 @@ def _power_int(rs: Arrays, e: Array) -> Arrays:
     return tuple(out)
 
 
+@jax.jit
 def _power_general(rs: Arrays, e: Array) -> Arrays:
     return tuple(_power1(r, e) for r in rs)
 
@@ -188,6 +193,7 @@ def _by_exponent(kernel, p: Array, *args):
     )
 
 
+@functools.partial(jax.jit, static_argnames=("mode",))
 def _parts(x: Array, sigma: Array, p: Array, mode: str | None = None):
     """Shared intermediates of N and dN/dx, coordinates as a list of arrays."""
     x = jnp.asarray(x, jnp.float64)

@@ -158,6 +158,8 @@ def _local_basis(t: np.ndarray, degree: int, tau: np.ndarray, deriv: int) -> np.
     return cur
 
 
+# Traced once per argument signature (jax.jit; see lpjax/collision/_kernels.py).
+@jax.jit
 def banded_evaluate(indices: Array, weights: Array, ctrl: Array) -> Array:
     """``sum_r weights[i, r] ctrl[indices[i, r]]``: (K, d+1) indices and weights,
     ``ctrl`` (n_ctrl, ...) -> (K, ...). Traceable in all three (a compiled caller can
