@@ -385,6 +385,20 @@ def _conds(jaxpr, depth=0):
     return found
 
 
+def _primitives(jaxpr):
+    """Names of the primitives of a jaxpr and of its sub-jaxprs (the kernels' jitted
+    helpers are ``jit`` equations whose body is a sub-jaxpr)."""
+    names = set()
+    for eqn in jaxpr.eqns:
+        names.add(eqn.primitive.name)
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (tuple, list)) else (param,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    names |= _primitives(inner)
+    return names
+
+
 @pytest.mark.parametrize(
     "fn", [lp.norm_hoisted, lp.grad_hoisted, lp.norm_and_grad_hoisted], ids=["n", "g", "ng"]
 )
@@ -409,5 +423,5 @@ def test_power_formula_is_chosen_once_around_the_whole_kernel(fn):
     assert all(v.aval.shape == () for e in beside for v in e.outvars), beside
     (cond,) = [e for e in found[0][1].eqns if e.primitive.name == "cond"]
     for branch in cond.params["branches"]:  # the kernel from |x_i| and max_i on
-        assert {"abs", "max"} <= {e.primitive.name for e in branch.jaxpr.eqns}
+        assert {"abs", "max"} <= _primitives(branch.jaxpr)
     assert _conds(jax.make_jaxpr(fn)(pts, SIGMA, jnp.full(5, 200.0)).jaxpr) == []
