@@ -369,6 +369,15 @@ def test_integer_exponent_powering_matches_exp_log_path(p):
     )
 
 
+def _sub_jaxprs(eqn):
+    """The jaxprs in an equation's parameters (cond branches, jit bodies, loop bodies)."""
+    for param in eqn.params.values():
+        for sub in param if isinstance(param, (tuple, list)) else (param,):
+            inner = getattr(sub, "jaxpr", sub)
+            if hasattr(inner, "eqns"):
+                yield inner
+
+
 def _conds(jaxpr, depth=0):
     """(depth, enclosing jaxpr) of each cond equation of a jaxpr, sub-jaxprs included;
     depth counts the conds around it."""
@@ -376,12 +385,8 @@ def _conds(jaxpr, depth=0):
     for eqn in jaxpr.eqns:
         if eqn.primitive.name == "cond":
             found.append((depth, jaxpr))
-        for param in eqn.params.values():
-            subs = param if isinstance(param, (tuple, list)) else (param,)
-            for sub in subs:
-                inner = getattr(sub, "jaxpr", sub)
-                if hasattr(inner, "eqns"):
-                    found += _conds(inner, depth + (eqn.primitive.name == "cond"))
+        for inner in _sub_jaxprs(eqn):
+            found += _conds(inner, depth + (eqn.primitive.name == "cond"))
     return found
 
 
@@ -391,11 +396,8 @@ def _primitives(jaxpr):
     names = set()
     for eqn in jaxpr.eqns:
         names.add(eqn.primitive.name)
-        for param in eqn.params.values():
-            for sub in param if isinstance(param, (tuple, list)) else (param,):
-                inner = getattr(sub, "jaxpr", sub)
-                if hasattr(inner, "eqns"):
-                    names |= _primitives(inner)
+        for inner in _sub_jaxprs(eqn):
+            names |= _primitives(inner)
     return names
 
 
