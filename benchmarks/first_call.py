@@ -23,9 +23,7 @@ benchmarks/results/README.md.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -36,18 +34,14 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+# The paper's obstacle, the pose sampler, the timing loop and the record format of
+# the clearance benchmark (importing it starts nothing: coal is imported on use).
+import clearance as bench  # noqa: E402
 
 import lpjax  # noqa: E402
 from lpjax.collision import clearance  # noqa: E402
-
-OBSTACLE_HL = np.array([10.0, 2.0, 5.0])
-OBSTACLE_POSE = lpjax.Pose.from_axis_angle((1.0, 1.0, 0.0), np.pi / 4)
-
-
-def emit(**record):
-    record.setdefault("machine", f"{platform.machine()} {os.cpu_count()} cpus")
-    print(json.dumps(record), flush=True)
 
 
 def measure(name, fn, args, repeats, **params):
@@ -58,39 +52,32 @@ def measure(name, fn, args, repeats, **params):
     t2 = time.perf_counter()
     compiled = lowered.compile()
     t3 = time.perf_counter()
-    jax.block_until_ready(compiled(*args))  # warm-up
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        ts.append(time.perf_counter() - t)
+    ts = bench.timed(compiled, args, repeats)
     run = statistics.median(ts)
-    emit(
+    bench.emit(
         name=name,
         params=params,
         trace_seconds=t1 - t0,
         lower_seconds=t2 - t1,
         compile_seconds=t3 - t2,
-        run_ms=[1e3 * run, 1e3 * min(ts)],
+        run_ms=[1e3 * run, 1e3 * float(ts.min())],
         first_call_over_run=(t3 - t0) / run,
         units="s",
     )
 
 
 def clearance_programs(repeats):
-    from test_clearance_oracle import sample_poses
-
-    obstacle = lpjax.Cuboid(OBSTACLE_HL, 200.0)
+    obstacle = lpjax.Cuboid(bench.OBSTACLE_HL, 200.0)
     robots = (
         (lpjax.Cuboid((2.0, 1.0, 1.0), 200.0), 20_000),
         (lpjax.BentCuboid((5.0, 1.0, 1.0), 0.35, 200.0), 2_000),
     )
     for robot, n in robots:
-        _, pos, quat = sample_poses(n, n)
+        _, pos, quat = bench.poses(n, seed=n)
         args = (jnp.asarray(pos), jnp.asarray(quat))
 
         def value(a, b, robot=robot):
-            return clearance(robot, lpjax.Pose(a, b), obstacle, OBSTACLE_POSE).value
+            return clearance(robot, lpjax.Pose(a, b), obstacle, bench.OBSTACLE_POSE).value
 
         def grad(a, b, value=value):
             return jax.grad(lambda a, b: jnp.sum(value(a, b)), argnums=(0, 1))(a, b)
