@@ -33,12 +33,9 @@ format: $(STAMP_TEST)
 	$(VENV)/bin/ruff check --fix .
 
 # The default suite excludes tests marked slow (full planner solves, long oracle
-# runs); `make test-slow` runs only those. `--dist loadscope` sends each module to one
-# worker, so a module-scoped fixture (a planned scenario, a compiled NLP) is built once
-# instead of once per worker, and tests that compile the same programs share them
-# (cold compilation cache, 2026-12-23: 874 s of pytest against 951 s, one run each).
+# runs); `make test-slow` runs only those.
 test: lint
-	$(PY) -m pytest -n 2 --dist loadscope -q -m "not slow" tests
+	$(PY) -m pytest -n 2 -q -m "not slow" tests
 
 test-slow: $(STAMP_TEST)
 	$(PY) -m pytest -n 2 -q -m slow tests
