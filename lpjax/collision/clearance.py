@@ -267,7 +267,7 @@ def _primal(th, bent, iters, pieces, starts):
     sol = S.solve_pair(
         a, b, hl_r, p_r, k_r, hl_o, p_o, bent=bent, iters=iters, pieces=pieces, starts=starts
     )
-    return _outcome(th, sol, bent, iters)
+    return _outcome(th, a, b, sol, bent, iters)
 
 
 def _primal_tile(ths, iters):
@@ -277,14 +277,14 @@ def _primal_tile(ths, iters):
     hl_r, p_r, k_r, _, _, hl_o, p_o, _, _ = ths
     a, b = jax.vmap(_frame)(ths)
     sol = S.solve_tile(a, b, hl_r, p_r, k_r, hl_o, p_o, iters=iters)
-    return jax.vmap(lambda th, sol: _outcome(th, sol, False, iters))(ths, sol)
+    return jax.vmap(lambda *z: _outcome(*z, False, iters))(ths, a, b, sol)
 
 
-def _outcome(th, sol, bent, iters):
-    """The pair's results from its surface solution: containment (obstacle centre
-    inside the robot), the robot-centre guard, the multiplier and the NaN rule."""
+def _outcome(th, a, b, sol, bent, iters):
+    """The pair's results from its surface solution (``a, b``: its frame,
+    :func:`_frame`): containment (obstacle centre inside the robot), the robot-centre
+    guard, the multiplier and the NaN rule."""
     hl_r, p_r, k_r, _, _, hl_o, p_o, _, _ = th
-    a, b = _frame(th)
     c_o = -K.tv(a, b)  # obstacle centre in the robot frame
     f_co, _ = _robot_level_grad(c_o, hl_r, p_r, k_r, bent)
     inside = f_co <= 1.0
