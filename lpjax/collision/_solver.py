@@ -404,6 +404,20 @@ def _step(x, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, one=None):
     return jnp.concatenate([dyr, dyo, jnp.stack([dt, dk])]), rnorm, v
 
 
+def _damped_update(x, dx):
+    """The Newton update of both robot kinds: ``x + scale * dx`` with the step clipped
+    to CLIP per chart coordinate (a quarter of that weight on log kappa), and t kept
+    positive (the contact level of a body that does not hold the obstacle centre;
+    at least 0.1 of its old value). ``x`` and ``dx`` are sequences of the 8 unknowns
+    (scalars per pair). Returns (the 8 new unknowns as a list, whether all are
+    finite); the caller keeps the old x where they are not."""
+    big = jnp.maximum(jnp.max(jnp.abs(jnp.stack(dx[:6]))), 0.25 * jnp.abs(dx[7]))
+    scale = jnp.minimum(1.0, CLIP / jnp.maximum(big, 1e-300))
+    x_new = [xi + scale * di for xi, di in zip(x, dx, strict=True)]
+    x_new[6] = jnp.maximum(x_new[6], 0.1 * x[6])
+    return x_new, jnp.all(jnp.isfinite(jnp.stack(x_new)))
+
+
 def _newton(x, args, iters):
     """``iters`` Newton steps of a bent robot's start (a Python int or a traced
     integer: one program for every count)."""
@@ -411,13 +425,8 @@ def _newton(x, args, iters):
     def body(_, carry):
         x, count = carry
         dx, rnorm, _ = _step(x, *args, _opaque_one(count))
-        big = jnp.maximum(jnp.max(jnp.abs(dx[:6])), 0.25 * jnp.abs(dx[7]))
-        scale = jnp.minimum(1.0, CLIP / jnp.maximum(big, 1e-300))
-        # t stays positive: the contact level of a body that does not hold the
-        # obstacle centre.
-        x_new = x + scale * dx
-        x_new = x_new.at[6].set(jnp.maximum(x_new[6], 0.1 * x[6]))
-        x_new = jnp.where(jnp.all(jnp.isfinite(x_new)), x_new, x)
+        x_new, finite = _damped_update(list(x), list(dx))
+        x_new = jnp.where(finite, jnp.stack(x_new), x)
         return x_new, count + (rnorm > TOL).astype(jnp.int32)
 
     x, count = jax.lax.fori_loop(0, iters, body, (x, jnp.zeros((), jnp.int32)))
@@ -510,12 +519,8 @@ def _until_converged(x, n, rn, args, iters):
     """
     dx, rnorm = _step_regular(x, *args, _opaque_one(n))
     go = (rnorm > TOL) & (n < iters)
-    big = jnp.maximum(jnp.max(jnp.abs(jnp.stack(dx[:6]))), 0.25 * jnp.abs(dx[7]))
-    scale = jnp.minimum(1.0, CLIP / jnp.maximum(big, 1e-300))
-    x_new = [xi + scale * di for xi, di in zip(x, dx, strict=True)]
-    # t stays positive (as in _newton).
-    x_new[6] = jnp.maximum(x_new[6], 0.1 * x[6])
-    keep = go & jnp.all(jnp.isfinite(jnp.stack(x_new)))
+    x_new, finite = _damped_update(x, dx)
+    keep = go & finite
     x_new = tuple(jnp.where(keep, xn, xi) for xn, xi in zip(x_new, x, strict=True))
     return x_new, n + go.astype(jnp.int32), rnorm, go
 
