@@ -94,21 +94,25 @@ def test_bent_bound_below_brute_force_minimum(kappa):
 
 
 def test_bound_certifies_a_pair_the_newton_solve_leaves_unconverged():
-    # curved-passage, p = 20 (2026-12-21): the robot's concave face against the end
-    # face of the divider, flat along z on both bodies; 100 Newton iterations leave
-    # residuals ~1e-2 on every start, the achieved value is 1.22
-    s = 3.0 ** (1.0 / 20.0)  # enclosing models
-    rob = BentCuboid(jnp.array([5.0, 1.0, 1.0]) * s, 0.199593, 20.0)
-    obs = Cuboid(jnp.array([10.0, 0.25, 3.0]) * s, 20.0)
-    opose = Pose(jnp.array([-10.0, 0.0, 0.0]), jnp.array([1.0, 0.0, 0.0, 0.0]))
+    # A strongly bent robot near an obstacle edge (pose 1974 of benchmarks/clearance.py's
+    # seed 0, in the obstacle frame): the default 20 iterations leave every start
+    # unconverged, the achieved value is 1.203; 30 iterations converge to the minimum,
+    # 1.188. (The curved-passage pair this test used until 2026-12-24 now converges:
+    # the face-refined grid starts of the bent solve.)
+    rob = BentCuboid(jnp.array([5.0, 1.0, 1.0]), 0.35, 200.0)
+    obs = Cuboid(jnp.array([10.0, 2.0, 5.0]), 200.0)
     pose = Pose(
-        jnp.array([2.22231, 2.903678, -0.030799]),
-        jnp.array([0.947393, -0.002866, -0.010614, -0.319884]),
+        jnp.array([12.859178498, 6.873513928, -3.234466529]),
+        jnp.array([-0.871401458, 0.149364988, 0.131428474, 0.448415159]),
     )
-    c = clearance(rob, pose, obs, opose, iterations=40)
+    c = clearance(rob, pose, obs, IDENTITY)
     assert not bool(c.converged)
-    lo = float(clearance_lower_bound(rob, pose, obs, opose, c.point))
+    lo = float(clearance_lower_bound(rob, pose, obs, IDENTITY, c.point))
     assert 1.15 < lo <= float(c.value)
+    # a bound of the minimum itself, not only of the unconverged value
+    done = clearance(rob, pose, obs, IDENTITY, iterations=40)
+    assert bool(done.converged)
+    assert lo <= float(done.value) < float(c.value)
 
 
 def test_bound_jit_vmap_and_bad_input():

@@ -130,6 +130,47 @@ def test_bent_matches_brute_force(poses256):
             assert not_beaten.mean() >= 0.95, (kk, not_beaten.mean())
 
 
+def test_bent_deep_penetrations_find_the_global_minimum():
+    """Deep penetrations of a strongly bent robot (the obstacle centre outside it),
+    where no box-dual or grid start lies in the basin of the global minimum. Without
+    the face-refined grid starts the solve returned, as converged, local minima 0.046,
+    0.16 and 0.039 above the global one (the first three poses) and did not converge
+    on the last two (2026-12-24; poses 109 and 139 of benchmarks/clearance.py's seed
+    0, 244, 310 and 91 of seed 1, here in the obstacle frame). Now each is converged
+    at the dense-sampling minimum."""
+    pos = np.array(
+        [
+            [-0.168484222, -1.633155034, 1.775456581],
+            [4.297722308, -1.939487051, 4.917448929],
+            [1.333218892, -2.006466401, 0.251025981],
+            [2.036969609, -1.466677253, -2.535314751],
+            [-1.374049948, 3.774594592, 4.518875125],
+        ]
+    )
+    quat = np.array(
+        [
+            [0.257481682, 0.453325806, 0.17424117, 0.835367531],
+            [-0.473393841, -0.570895242, -0.049496213, -0.668974603],
+            [-0.382680758, -0.915941658, -0.082479369, -0.088337251],
+            [-0.646903746, 0.155909844, -0.215596931, 0.714650703],
+            [-0.831588129, 0.134790253, 0.533775767, 0.073322586],
+        ]
+    )
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    robot = lpjax.BentCuboid((5.0, 1.0, 1.0), 0.35, 200.0)
+    obstacle = lpjax.Cuboid(OBSTACLE_HL, 200.0)
+    res = clearance(robot, lpjax.Pose(pos, quat), obstacle, lpjax.Pose(np.zeros(3)))
+    rot = Rotation.from_quat(quat[:, [1, 2, 3, 0]]).as_matrix()
+    n = 200
+    bv, _ = brute_force(robot, rot, pos, obstacle, n=n)
+    v = np.asarray(res.value)
+    assert np.all(np.asarray(res.converged)), np.asarray(res.converged)
+    assert np.all(bv < 0.6)  # deep: far below contact
+    # Between the sampled minimum minus its resolution and the sampled minimum.
+    assert np.all(v >= bv - sampling_slack(robot, obstacle, n)), (v, bv)
+    assert np.all(v <= bv + 1e-4), (v, bv)
+
+
 def optax_reference(robot, rot, pos, obstacle, u0, steps=3000):
     """Two-stage reference: Adam on unbent coordinates, re-projected onto the Lp sphere.
 

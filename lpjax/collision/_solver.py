@@ -54,9 +54,10 @@ evaluating 30 candidates (no transcendental function). The seed is the pair of
 exact Lp support points in the winning direction, with matched normals. For a
 bent robot the body is cut into ``pieces`` straight boxes along its arc; the best
 ``starts`` (piece, direction) candidates (cut faces excluded), the best points of
-a fixed grid on the unbent surface (ranked by the obstacle's box norm) and the
-surface point below the obstacle centre are all solved, and the lowest surface
-value wins (the body is not convex: Remark 5).
+a fixed grid on the unbent surface (ranked by the obstacle's box norm), the best
+few of those refined by a pattern search on their face (:func:`_refine_on_face`)
+and the surface point below the obstacle centre are all solved, and the lowest
+surface value wins (the body is not convex: Remark 5).
 
 Everything is fixed-size, so the kernel vmaps and jits; the only data-dependent
 loops are the compacted groups of :func:`_newton_compact` (bounded by the
@@ -224,6 +225,31 @@ def _surface_grid(counts: tuple[int, int, int]):
                     q[o2] = float(y)
                     pts.add(tuple(q))
     return np.array(sorted(pts))
+
+
+def _refine_on_face(score, q, spacing, levels):
+    """Pattern search from a point ``q`` of the unit cube's surface (a point of
+    :func:`_surface_grid`) for a lower ``score(q)``: at level l the 3 x 3 points
+    spaced ``spacing * 2**-(l + 1)`` (per axis) around the current point along the
+    two axes of its face, clipped to the cube, and the best of them is kept. The
+    current point is among the candidates, so the score never increases; after
+    ``levels`` levels the point is resolved to ``spacing * 2**-levels``."""
+    k = jnp.argmax(jnp.abs(q))  # the axis normal to q's face
+    o1 = jnp.where(k == 0, 1, 0)
+    o2 = jnp.where(k == 2, 1, 2)
+    steps = jnp.asarray([(i, j) for i in (-1.0, 0.0, 1.0) for j in (-1.0, 0.0, 1.0)])
+
+    def level(lev, q):
+        h = spacing * 0.5 ** (lev + 1)
+
+        def candidate(st):
+            d = jnp.zeros(3).at[o1].set(st[0] * h[o1]).at[o2].set(st[1] * h[o2])
+            return jnp.clip(q + d, -1.0, 1.0)
+
+        cands = jax.vmap(candidate)(steps)
+        return cands[jnp.argmin(jax.vmap(score)(cands))]
+
+    return jax.lax.fori_loop(0, levels, level, q)
 
 
 def _unit(v: Array) -> tuple[Array, Array]:
@@ -632,6 +658,8 @@ def solve_pair(
     starts: int,
     grid: tuple[int, int, int] = (21, 5, 5),
     grid_starts: int = 8,
+    refined_starts: int = 3,
+    refine_levels: int = 5,
 ):
     """Closest point of one pair on the robot surface. Returns a dict of arrays.
 
@@ -690,22 +718,24 @@ def solve_pair(
         return _seed_state(u, wt, t0, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent)
 
     x0s = jax.vmap(make_seed)(pi, di, top)
+
     # Plus the best points of a fixed grid on the unbent surface, ranked by the
     # box norm of the obstacle (minima sit on edges, corners and the concave face,
     # Remark 5), each seeded with its own normal: the diversity the box dual of
     # straight pieces lacks on a strongly bent body.
-    gu = jnp.asarray(_surface_grid(grid)) * s_r[None, :]
-    gu = gu / jax.vmap(lambda q: K.lp_value(q, s_r, p_r))(gu)[:, None]
+    def on_surface(u):  # radially onto the unbent Lp surface
+        return u / K.lp_value(u, s_r, p_r)
+
+    gu = jax.vmap(on_surface)(jnp.asarray(_surface_grid(grid)) * s_r[None, :])
     gv = jax.vmap(lambda q: _bent.bend(q, kappa_r))(gu)
     gw = K.mm(gv, a.T) + b[None, :]
     ginf = jnp.max(jnp.abs(gw) / s_o[None, :], axis=-1)
     _, gi = jax.lax.top_k(-ginf, grid_starts)
 
-    def grid_seed(i):
-        w = gw[i]
+    def surface_seed(u, w):  # u on the unbent surface, w its obstacle-frame image
         t0 = jnp.maximum(K.lp_value(w, s_o, p_o), t_min)
         return _seed_state(
-            gu[i], w / t0, t0, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent, refine=False
+            u, w / t0, t0, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent, refine=False
         )
 
     # And the surface point radially below the obstacle centre (unbent
@@ -715,7 +745,29 @@ def solve_pair(
     wc = K.mv(a, _bent.bend(uc, kappa_r)) + b
     tc = jnp.maximum(K.lp_value(wc, s_o, p_o), t_min)
     xc = _seed_state(uc, wc / tc, tc, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent, refine=False)
-    x0s = jnp.concatenate([x0s, jax.vmap(grid_seed)(gi), xc[None]])
+
+    # And the best grid points refined on their face: a grid point only lands in the
+    # basin of a minimum that lies within about a grid spacing of it, and the basins
+    # of this chart are small where the obstacle is deep inside the robot.
+    def image(q):  # a point of the unit cube's surface -> (u, w)
+        u = on_surface(q * s_r)
+        return u, K.mv(a, _bent.bend(u, kappa_r)) + b
+
+    def box_norm(q):
+        return jnp.max(jnp.abs(image(q)[1]) / s_o)
+
+    spacing = 2.0 / (jnp.asarray(grid, jnp.float64) - 1.0)
+    qs = jax.vmap(lambda q: _refine_on_face(box_norm, q, spacing, refine_levels))(
+        jnp.asarray(_surface_grid(grid))[gi[:refined_starts]]
+    )
+    x0s = jnp.concatenate(
+        [
+            x0s,
+            jax.vmap(surface_seed)(gu[gi], gw[gi]),
+            xc[None],
+            jax.vmap(lambda q: surface_seed(*image(q)))(qs),
+        ]
+    )
 
     args = (a, b, s_r, p_r, kappa_r, s_o, p_o, consts)
     # Every start runs the full count; the lowest surface value wins, converged

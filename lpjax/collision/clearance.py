@@ -128,7 +128,7 @@ DEFAULT_CHUNK_SIZE = 1024
 #: Pairs per tile, the one width the kernel is ever compiled for (``lax.map`` over
 #: tiles, ``vmap`` inside), per robot kind: results do not depend on the batch size
 #: or ``chunk_size`` (module docstring, Batching). Live intermediates are bounded by
-#: the tile (about 1.5 kB per pair regular; a bent pair solves 19 starts). Regular
+#: the tile (about 1.5 kB per pair regular; a bent pair solves 22 starts). Regular
 #: tiles are wide enough for the compaction of their Newton iterations to pay
 #: (lpjax.collision._solver.solve_tile).
 TILE = {"regular": 256, "bent": 16}
@@ -605,7 +605,8 @@ def clearance(
             count: every value runs the same compiled program.
         pieces: bent robots only: straight boxes used for seeding (default 8).
         starts: bent robots only: box-dual seeds solved per pair (default 10;
-            8 grid seeds and 1 centre seed are added).
+            8 grid seeds, 3 seeds at the best grid points refined on their
+            face and 1 centre seed are added).
 
     Returns:
         :class:`Clearance` with the broadcast batch shape of all arguments.
