@@ -119,11 +119,15 @@ def test_bent_matches_brute_force(poses256):
         # Never below the sampled minimum by more than the sampling resolution.
         assert np.all(vk[out] >= bv[out] - slack)
         # The bent body is not convex (Remark 5): the multi-start solve finds the
-        # global minimum on all but about 1 % of random poses (measured: 0.9 % at
-        # kappa = 0.3 over 1000 poses); there it returns a local one, at most 0.1
-        # above (measured 0.07). Straight (kappa ~ 0) bodies: always the global one.
+        # global minimum on all but a few random poses; there it returns a local one.
+        # Measured over 1000 poses (random_poses seed 5, 2026-12-24): above the
+        # sampled minimum on 0.2 % at kappa = 0.3 and 0.1 % at -0.5, at most 0.013
+        # above (before the face-refined grid starts: 1.0 % and 0.4 %, up to 0.15).
+        # Here 2 of the 64 at kappa = 0.3, near contact: 0.0033 above (converged)
+        # and 0.0136 (not converged), with and without those starts.
+        # Straight (kappa ~ 0) bodies: always the global one.
         not_beaten = vk[out] <= bv[out] + 1e-9
-        assert np.all(vk[out] <= bv[out] + 0.1)
+        assert np.all(vk[out] <= bv[out] + 0.02)
         if abs(kk) < 1e-9:
             assert np.all(not_beaten)
         else:
