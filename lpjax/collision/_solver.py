@@ -723,14 +723,17 @@ def solve_pair(
     # box norm of the obstacle (minima sit on edges, corners and the concave face,
     # Remark 5), each seeded with its own normal: the diversity the box dual of
     # straight pieces lacks on a strongly bent body.
-    def on_surface(u):  # radially onto the unbent Lp surface
-        return u / K.lp_value(u, s_r, p_r)
+    def image(q):  # a point of the unit cube's surface -> (u, w)
+        u = q * s_r
+        u = u / K.lp_value(u, s_r, p_r)  # radially onto the unbent Lp surface
+        return u, K.mv(a, _bent.bend(u, kappa_r)) + b
 
-    gu = jax.vmap(on_surface)(jnp.asarray(_surface_grid(grid)) * s_r[None, :])
-    gv = jax.vmap(lambda q: _bent.bend(q, kappa_r))(gu)
-    gw = K.mm(gv, a.T) + b[None, :]
-    ginf = jnp.max(jnp.abs(gw) / s_o[None, :], axis=-1)
-    _, gi = jax.lax.top_k(-ginf, grid_starts)
+    def box_norm(w):  # of the obstacle, at an obstacle-frame point w
+        return jnp.max(jnp.abs(w) / s_o)
+
+    qg = jnp.asarray(_surface_grid(grid))
+    gu, gw = jax.vmap(image)(qg)
+    _, gi = jax.lax.top_k(-jax.vmap(box_norm)(gw), grid_starts)
 
     def surface_seed(u, w):  # u on the unbent surface, w its obstacle-frame image
         t0 = jnp.maximum(K.lp_value(w, s_o, p_o), t_min)
@@ -749,16 +752,13 @@ def solve_pair(
     # And the best grid points refined on their face: a grid point only lands in the
     # basin of a minimum that lies within about a grid spacing of it, and the basins
     # of this chart are small where the obstacle is deep inside the robot.
-    def image(q):  # a point of the unit cube's surface -> (u, w)
-        u = on_surface(q * s_r)
-        return u, K.mv(a, _bent.bend(u, kappa_r)) + b
-
-    def box_norm(q):
-        return jnp.max(jnp.abs(image(q)[1]) / s_o)
-
     spacing = 2.0 / (jnp.asarray(grid, jnp.float64) - 1.0)
-    qs = jax.vmap(lambda q: _refine_on_face(box_norm, q, spacing, refine_levels))(
-        jnp.asarray(_surface_grid(grid))[gi[:refined_starts]]
+
+    def score(q):
+        return box_norm(image(q)[1])
+
+    qs = jax.vmap(lambda q: _refine_on_face(score, q, spacing, refine_levels))(
+        qg[gi[:refined_starts]]
     )
     x0s = jnp.concatenate(
         [
