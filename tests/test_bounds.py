@@ -95,8 +95,8 @@ def test_bent_bound_below_brute_force_minimum(kappa):
 
 def test_bound_certifies_a_pair_the_newton_solve_leaves_unconverged():
     # A strongly bent robot near an obstacle edge (pose 1974 of benchmarks/clearance.py's
-    # seed 0, in the obstacle frame): the default 20 iterations leave every start
-    # unconverged, the achieved value is 1.203; 30 iterations converge to the minimum,
+    # seed 0, in the obstacle frame): after the default 20 iterations the returned
+    # start is unconverged, its achieved value 1.203; 30 iterations converge to the minimum,
     # 1.188. (The curved-passage pair this test used until 2026-12-24 now converges:
     # the face-refined grid starts of the bent solve.)
     rob = BentCuboid(jnp.array([5.0, 1.0, 1.0]), 0.35, 200.0)
