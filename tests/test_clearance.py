@@ -353,6 +353,63 @@ def test_bent_tangents_match_finite_differences(kappa):
     assert abs(float(np.asarray(jac[3])[0])) > 1e-3  # d value / d curvature is not trivial
 
 
+def _second_order_case(bent):
+    robot = (
+        lpjax.BentCuboid((2.0, 1.0, 1.0), 0.3, 8.0) if bent else lpjax.Cuboid((2.0, 1.0, 1.0), 8.0)
+    )
+    obstacle = lpjax.Cuboid((3.0, 2.0, 1.0), 8.0)
+    op = lpjax.Pose(jnp.zeros(3), jnp.array([1.0, 0.0, 0.0, 0.0]))
+    q = lpjax.Pose.from_axis_angle((1.0, 2.0, 0.5), 0.7).quaternion
+
+    def value(x):
+        return clearance(robot, lpjax.Pose(x, q), obstacle, op).value
+
+    x0 = jnp.array([5.0, 3.0, 2.0])
+    grad = jax.grad(value)
+    h = 1e-5
+    fd = np.stack(
+        [(np.asarray(grad(x0 + h * e)) - np.asarray(grad(x0 - h * e))) / (2 * h) for e in np.eye(3)]
+    )
+    return value, x0, fd
+
+
+def _module():
+    return importlib.import_module("lpjax.collision.clearance")
+
+
+def test_eager_derivatives_reuse_the_eager_solver_program():
+    """An eager jax.jvp / jax.grad solves the primal with the one eager program (the
+    batch-level rule) and compiles only the tangent program: no second copy of the
+    Newton solver (``_clearance_flat``), no second eager program."""
+    mod = _module()
+    value, x0, _ = _second_order_case(False)
+    np.asarray(value(x0))
+    eager, flat = mod._clearance_eager._cache_size(), mod._clearance_flat._cache_size()
+    _, t = jax.jvp(value, (x0,), (jnp.array([1.0, 0.0, 0.0]),))
+    g = jax.grad(value)(x0)
+    assert float(t) == pytest.approx(float(g[0]), rel=1e-12, abs=1e-15)
+    assert mod._clearance_eager._cache_size() == eager
+    assert mod._clearance_flat._cache_size() == flat
+
+
+def test_second_derivatives_forward_over_forward():
+    """d^2 value / d position^2 by jacfwd(jacfwd) (the implicit rule differentiated
+    again) against finite differences of the gradient. A regular robot only, one
+    composition: jacrev(jacfwd) and the bent robot (kappa 0.3) pass too (measured
+    2026-12-24), for ~60 s more compilation."""
+    value, x0, fd = _second_order_case(False)
+    h = jax.jacfwd(jax.jacfwd(value))(x0)
+    np.testing.assert_allclose(np.asarray(h), fd, atol=1e-6 * np.abs(fd).max())
+
+
+@pytest.mark.xfail(strict=True, reason="forward-over-reverse (jax.hessian) is wrong, see docs")
+def test_second_derivatives_forward_over_reverse():
+    """Known defect (the clearance docstring, Gradients): jacfwd(jacrev) differs from the
+    finite differences (by 0.2 on this pair); it did before the batch-level rule too."""
+    value, x0, fd = _second_order_case(False)
+    np.testing.assert_allclose(np.asarray(jax.hessian(value)(x0)), fd, atol=1e-6 * np.abs(fd).max())
+
+
 def test_batch_broadcasting_matches_single_calls():
     robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
     rng = np.random.default_rng(0)

@@ -44,7 +44,7 @@ Remark 5) is solved from several starts at once: the best ``starts`` (default
 best points of a fixed surface grid and the surface point below the obstacle
 centre; the lowest value wins. On random poses this finds the global minimum on about 99 % of bent
 pairs (all regular ones); the others get a local minimum, an achieved value
-(never below the true minimum), within 0.1 of it in the tests.
+(never below the true minimum), within 0.02 of it in the tests.
 
 Gradients: ``jax.custom_jvp``. The value's tangent is the envelope theorem
 ``d value = d_theta [N_o(w(v*)) + lambda* (F(v*) - 1)]`` (implicit
@@ -52,7 +52,18 @@ differentiation of the KKT system, first order), the point's and the
 multiplier's tangents solve the linearised KKT system of the multiplier form;
 no derivative flows through the iterations. Differentiable in both poses
 (position, and the quaternion through the homogeneous rotation formula) and in
-every shape parameter (half-lengths, curvature, p).
+every shape parameter (half-lengths, curvature, p). The rule is defined on the
+whole batch: its primal is solved as an undifferentiated call would solve it
+(eagerly, by the one eager program below, when ``jax.jvp`` / ``jax.grad`` /
+``jax.jacfwd`` are applied to an eager call), and the tangents come from a
+separate program without the Newton iterations, compiled per bucket of batch
+sizes (about 6 s for a bent robot on a 2-core CPU, against ~30 s for a second
+copy of the solver). Second derivatives: ``jax.jacfwd(jax.jacfwd(f))`` and
+``jax.jacrev(jax.jacfwd(f))`` agree with finite differences of the gradient;
+**forward-over-reverse, ``jax.jacfwd(jax.jacrev(f))`` and so ``jax.hessian``,
+does not** (0.2 off on a pair whose Hessian entries are ~0.1; the same before
+the rule moved to the batch level; with the tangent tiles vmapped instead of a
+``lax.map`` it agrees, the cause is not found yet): use forward-over-forward.
 
 Batching: every leaf (poses, shape parameters) may carry leading batch axes;
 they are broadcast against each other explicitly (mismatch -> ``ValueError``).
@@ -63,11 +74,11 @@ Compilations: an eager call (concrete input) runs one chunk per lane per call of
 tiles of each lane and only those are computed (the loop's trip count is an
 argument), so a batch of 1 pair costs one tile and a batch of 10^6 pairs needs no
 other program (a bent robot's program takes ~20 s to compile on a 2-core CPU, a
-regular one's ~7 s). Under a transformation (``jit``, ``vmap``, ``grad``) the
-pairs are padded (with copies of the first pair, dropped afterwards) to at least
-two tiles per lane, a power of two of tiles up to one chunk and whole chunks
-beyond, and the whole padded batch is one program, a ``lax.map`` over all its
-tiles (differentiable, unlike a loop with a traced trip count).
+regular one's ~7 s); differentiating an eager call adds only the tangent program
+(Gradients, above). Under ``jit`` or ``vmap`` the pairs are padded (with copies of
+the first pair, dropped afterwards) to at least two tiles per lane, a power of two
+of tiles up to one chunk and whole chunks beyond, and the whole padded batch is one
+program, a ``lax.map`` over all its tiles.
 
 Devices: there is one lane (an independent loop over tiles) per device of the
 default backend. A batch sharded across devices (``jax.sharding``, e.g. on CPU
@@ -104,6 +115,7 @@ or shape entry gets ``value``, ``point`` and ``multiplier`` NaN and
 
 from __future__ import annotations
 
+import contextlib
 import functools
 
 import jax
@@ -133,6 +145,9 @@ DEFAULT_CHUNK_SIZE = 1024
 #: (lpjax.collision._solver.solve_tile).
 TILE = {"regular": 256, "bent": 16}
 DEFAULT_ITERATIONS = {"regular": 10, "bent": 20}
+# The evaluation trace as the current one (``jax.core.eval_context``, exported by jax
+# 0.10; without it an eager gradient compiles the eager program twice, same results).
+_EVAL_CONTEXT = getattr(jax.core, "eval_context", contextlib.nullcontext)
 DEFAULT_PIECES = 8
 DEFAULT_STARTS = 10
 
@@ -313,47 +328,19 @@ def _outcome(th, a, b, sol, bent, iters):
     return (value, point, mult, conv.astype(jnp.float64), count.astype(jnp.float64)), masks
 
 
-@functools.cache
-def _pair_fn(bent: bool, pieces: int, starts: int):
-    """The per-pair clearance ``pair(th, iters)`` with its implicit-differentiation
-    rule. ``iters`` is a traced integer argument (so one compiled program serves every
-    iteration count); its tangent (float0) is ignored. It must be an argument, not a
-    closure: a custom_jvp function may not close over a traced value that a
-    differentiation transform then sees."""
-
-    @jax.custom_jvp
-    def pair(th, iters):
-        out, _ = _primal(th, bent, iters, pieces, starts)
-        return out
-
-    @pair.defjvp
-    def pair_jvp(primals, tangents):
-        (th, iters), (dth, _) = primals, tangents
-        out, masks = _primal(th, bent, iters, pieces, starts)
-        return out, _tangents(th, dth, out, masks, bent)
-
-    return pair
+def _pair(th, iters, bent, pieces, starts):
+    """One pair's 5 outputs (value, point, multiplier, converged, iterations) and its 2
+    case masks (obstacle centre inside the robot, robot-centre guard) as floats: the
+    masks are what :func:`_tangents` needs of the primal solve."""
+    out, (inside, use_centre) = _primal(th, bent, iters, pieces, starts)
+    return out + (inside.astype(jnp.float64), use_centre.astype(jnp.float64))
 
 
-@functools.cache
-def _tile_fn():
-    """The clearance of a tile of regular pairs, ``tile(ths, iters)`` (every leaf with
-    the tile axis first): :func:`_pair_fn` for the whole tile at once, so that the
-    Newton iterations are compacted across it (:func:`_primal_tile`); the same
-    implicit-differentiation rule, vmapped over the tile."""
-
-    @jax.custom_jvp
-    def tile(ths, iters):
-        out, _ = _primal_tile(ths, iters)
-        return out
-
-    @tile.defjvp
-    def tile_jvp(primals, tangents):
-        (ths, iters), (dths, _) = primals, tangents
-        out, masks = _primal_tile(ths, iters)
-        return out, jax.vmap(lambda *a: _tangents(*a, False))(ths, dths, out, masks)
-
-    return tile
+def _tile_outputs(ths, iters):
+    """:func:`_pair` of regular robots for a tile of pairs (leading axis), the Newton
+    iterations compacted across the tile (:func:`_primal_tile`)."""
+    out, (inside, use_centre) = _primal_tile(ths, iters)
+    return out + (inside.astype(jnp.float64), use_centre.astype(jnp.float64))
 
 
 def _tangents(th, dth, out, masks, bent):
@@ -410,13 +397,11 @@ def _tiled_pairs(leaves, *, bent, iters, pieces, starts, lanes, loop, min_tiles)
     sharded across devices is partitioned along, so each device runs its own loop.
     ``vpair`` is the per-pair kernel vmapped over a tile."""
     if bent:
-        pair_fn = _pair_fn(bent, pieces, starts)
-        vpair = jax.vmap(lambda th: pair_fn(th, iters))
+        vpair = jax.vmap(lambda th: _pair(th, iters, bent, pieces, starts))
     else:
-        tile_fn = _tile_fn()
 
         def vpair(ths):
-            return tile_fn(ths, iters)
+            return _tile_outputs(ths, iters)
 
     tile = TILE["bent" if bent else "regular"]
     n = leaves[0].shape[0]
@@ -432,7 +417,8 @@ def _tiled_pairs(leaves, *, bent, iters, pieces, starts, lanes, loop, min_tiles)
 @functools.partial(jax.jit, static_argnames=("bent", "pieces", "starts", "lanes"))
 def _clearance_flat(leaves, *, bent, iters, pieces, starts, lanes):
     """The program of traced calls: every pair of ``leaves`` (at least two tiles per
-    lane), one ``lax.map`` over the tiles per lane (differentiable)."""
+    lane), one ``lax.map`` over the tiles per lane (differentiated through the batch
+    rule of :func:`_batch_fn`, not through its iterations)."""
 
     def loop(tiles, vpair):
         return jax.lax.map(vpair, tiles)
@@ -452,8 +438,9 @@ def _clearance_eager(leaves, active, *, bent, iters, pieces, starts, lanes):
 
     A ``fori_loop`` with a traced trip count, so XLA never inlines it (a trip count it
     cannot see), and the kernel is compiled once, for one tile inside one loop: every
-    tile of every eager call runs the same code. Not differentiable (a loop with a
-    traced trip count has no transpose); differentiated and traced calls go through
+    tile of every eager call runs the same code. Never differentiated itself (a loop
+    with a traced trip count has no transpose): the batch rule of :func:`_batch_fn`
+    runs it for concrete primals and adds the tangents; traced calls go through
     :func:`_clearance_flat`, which is only ever given tracers."""
 
     def loop(tiles, vpair):
@@ -472,6 +459,91 @@ def _clearance_eager(leaves, active, *, bent, iters, pieces, starts, lanes):
     )  # fmt: skip
 
 
+@functools.partial(jax.jit, static_argnames=("bent", "lanes"))
+def _clearance_tangents(leaves, dleaves, outs, *, bent, lanes):
+    """Tangents of the 5 outputs of every pair of ``leaves`` (padded like the traced
+    primal, :func:`_num_tiles`) along ``dleaves``, from the primal outputs and masks
+    ``outs`` (the 7 arrays of :func:`_pair`): :func:`_tangents`, one ``lax.map`` over
+    tiles per lane. No Newton iteration is in this program."""
+    tile = TILE["bent" if bent else "regular"]
+    n = leaves[0].shape[0]
+    m = n // (tile * lanes)
+    lead = (m, tile) if lanes == 1 else (lanes, m, tile)
+    tiles = tuple(
+        tuple(x.reshape(lead + x.shape[1:]) for x in group) for group in (leaves, dleaves, outs)
+    )
+
+    def one(th, dth, o):
+        return _tangents(th, dth, o[:5], (o[5] > 0.5, o[6] > 0.5), bent)
+
+    def one_tile(args):
+        return jax.vmap(one)(*args)
+
+    def run(ts):
+        return jax.lax.map(one_tile, ts)
+
+    d = run(tiles) if lanes == 1 else jax.vmap(run)(tiles)
+    return tuple(x.reshape((n,) + x.shape[len(lead) :]) for x in d)
+
+
+@functools.cache
+def _batch_fn(bent: bool, pieces: int, starts: int, lanes: int, chunk: int):
+    """``batch(flat, iters)``: the 7 outputs of :func:`_pair` (5 results and 2 case
+    masks) for every pair of the flattened leaves ``flat``, with the
+    implicit-differentiation rule at the level of the whole batch.
+
+    The rule solves the primal the way an undifferentiated call does (the one eager
+    program :func:`_clearance_eager` when the primal inputs are concrete, as they are
+    in an eager ``jax.jvp`` / ``jax.grad``; :func:`_clearance_flat` under ``jit``) and
+    adds the tangents by :func:`_clearance_tangents`, so differentiating an eager call
+    compiles the small tangent program, not a second copy of the Newton solver (bent
+    robot, 2-core CPU: ~30 s each for ``jvp`` and for ``grad`` before). ``iters`` is
+    a traced integer argument (its tangent, float0, is ignored): a custom_jvp
+    function may not close over a traced value that a differentiation transform then
+    sees."""
+    tile = TILE["bent" if bent else "regular"]
+
+    def solve(flat, iters):
+        n = flat[0].shape[0]
+        static = dict(bent=bent, iters=iters, pieces=pieces, starts=starts, lanes=lanes)
+        if is_concrete(flat, iters):
+            # Concrete primals inside a differentiation rule: eager jax.grad runs this
+            # under its partial-evaluation trace, whose rule for a jit call rebuilds the
+            # program (a second compilation of the eager program). Evaluate here, with
+            # the one compiled program.
+            with _EVAL_CONTEXT():
+                return _eager_chunks(list(flat), n, chunk, lanes, static)
+        total = _num_tiles(n, chunk, tile, lanes) * tile
+        outs = _clearance_flat(tuple(_spread(_pad(list(flat), total), lanes)), **static)
+        return [o[:n] for o in outs]
+
+    @jax.custom_jvp
+    def batch(flat, iters):
+        return tuple(solve(flat, iters))
+
+    @batch.defjvp
+    def batch_jvp(primals, tangents):
+        (flat, iters), (dflat, _) = primals, tangents
+        # Through ``batch`` itself, not ``solve``: a derivative of this rule (second
+        # order) then differentiates the primal by this rule again, not through the
+        # Newton iterations.
+        outs = batch(flat, iters)
+        n = flat[0].shape[0]
+        total = _num_tiles(n, chunk, tile, lanes) * tile
+        zeros = [jnp.zeros((total - n,) + x.shape[1:], x.dtype) for x in dflat]
+        d = _clearance_tangents(
+            tuple(_pad(list(flat), total)),
+            tuple(jnp.concatenate([x, z]) for x, z in zip(dflat, zeros, strict=True)),
+            tuple(_pad(list(outs), total)),
+            bent=bent,
+            lanes=lanes,
+        )
+        masks = tuple(jnp.zeros_like(x) for x in outs[5:])  # piecewise constant
+        return tuple(outs), tuple(x[:n] for x in d) + masks
+
+    return batch
+
+
 def _eager_chunks(flat: list[Array], n: int, chunk: int, lanes: int, static) -> list[Array]:
     """Eager batches (module docstring, Batching): ``lanes * chunk`` pairs per call of
     the one program :func:`_clearance_eager`, each lane computing only the tiles that
@@ -482,7 +554,7 @@ def _eager_chunks(flat: list[Array], n: int, chunk: int, lanes: int, static) -> 
     per_chunk = chunk // tile
     step = lanes * chunk
     host = [np.asarray(x) for x in flat]
-    parts: list[list[np.ndarray]] = [[] for _ in range(5)]  # the kernel's 5 outputs
+    parts: list[list[np.ndarray]] = [[] for _ in range(7)]  # the kernel's 7 outputs
     for i in range(0, n, step):
         c = min(step, n - i)
         k = -(-c // (tile * lanes))  # tiles per lane that hold pairs (<= per_chunk)
@@ -648,12 +720,10 @@ def clearance(
     per_chunk = _chunk_tiles(chunk, tile)
     if n == 0:  # an empty batch: nothing to compute (and no first pair to pad with)
         outs = [jnp.zeros((0,) + core, jnp.float64) for core in ((), (3,), (), (), ())]
-    elif is_concrete(flat):
-        outs = _eager_chunks(flat, n, per_chunk * tile, lanes, static)
     else:
-        total = _num_tiles(n, chunk, tile, lanes) * tile
-        outs = _clearance_flat(tuple(_spread(_pad(flat, total), lanes)), **static)
-    value, point, mult, conv, count = (x[:n] for x in outs)
+        batch_fn = _batch_fn(bent, static["pieces"], static["starts"], lanes, per_chunk * tile)
+        outs = batch_fn(tuple(flat), static["iters"])
+    value, point, mult, conv, count = (x[:n] for x in outs[:5])
     return build(
         Clearance,
         value=value.reshape(batch),
