@@ -392,6 +392,7 @@ def test_eager_derivatives_reuse_the_eager_solver_program():
     assert mod._clearance_flat._cache_size() == flat
 
 
+@pytest.mark.slow  # 30 s of compilation in the default suite (CI 2026-12-24)
 def test_second_derivatives_forward_over_forward():
     """d^2 value / d position^2 by jacfwd(jacfwd) (the implicit rule differentiated
     again) against finite differences of the gradient. A regular robot only, one
@@ -402,6 +403,7 @@ def test_second_derivatives_forward_over_forward():
     np.testing.assert_allclose(np.asarray(h), fd, atol=1e-6 * np.abs(fd).max())
 
 
+@pytest.mark.slow  # 20 s of compilation
 @pytest.mark.xfail(strict=True, reason="forward-over-reverse (jax.hessian) is wrong, see docs")
 def test_second_derivatives_forward_over_reverse():
     """Known defect (the clearance docstring, Gradients): jacfwd(jacrev) differs from the

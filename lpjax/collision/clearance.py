@@ -58,8 +58,9 @@ whole batch: its primal is solved as an undifferentiated call would solve it
 ``jax.jacfwd`` are applied to an eager call), and the tangents come from a
 separate program without the Newton iterations, compiled per bucket of batch
 sizes (about 6 s for a bent robot on a 2-core CPU, against ~30 s for a second
-copy of the solver). Second derivatives: ``jax.jacfwd(jax.jacfwd(f))`` and
-``jax.jacrev(jax.jacfwd(f))`` agree with finite differences of the gradient;
+copy of the solver). Second derivatives (tested by ``make test-slow`` only):
+``jax.jacfwd(jax.jacfwd(f))`` and ``jax.jacrev(jax.jacfwd(f))`` agree with finite
+differences of the gradient;
 **forward-over-reverse, ``jax.jacfwd(jax.jacrev(f))`` and so ``jax.hessian``,
 does not** (0.2 off on a pair whose Hessian entries are ~0.1; the same before
 the rule moved to the batch level; with the tangent tiles vmapped instead of a
