@@ -745,9 +745,7 @@ def solve_pair(
     # coordinates): the start for deep penetrations, where N_o is a cone.
     uc = _bent.unbend(-K.tv(a, b), kappa_r)
     uc = uc / jnp.maximum(K.lp_value(uc, s_r, p_r), 1e-300)
-    wc = K.mv(a, _bent.bend(uc, kappa_r)) + b
-    tc = jnp.maximum(K.lp_value(wc, s_o, p_o), t_min)
-    xc = _seed_state(uc, wc / tc, tc, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent, refine=False)
+    xc = surface_seed(uc, K.mv(a, _bent.bend(uc, kappa_r)) + b)
 
     # And the best grid points refined on their face: a grid point only lands in the
     # basin of a minimum that lies within about a grid spacing of it, and the basins

@@ -329,19 +329,22 @@ def _outcome(th, a, b, sol, bent, iters):
     return (value, point, mult, conv.astype(jnp.float64), count.astype(jnp.float64)), masks
 
 
+def _with_masks(out, masks):
+    """The 5 outputs and the 2 case masks (obstacle centre inside the robot,
+    robot-centre guard) as floats: the masks are what :func:`_tangents` needs of the
+    primal solve."""
+    return out + tuple(m.astype(jnp.float64) for m in masks)
+
+
 def _pair(th, iters, bent, pieces, starts):
-    """One pair's 5 outputs (value, point, multiplier, converged, iterations) and its 2
-    case masks (obstacle centre inside the robot, robot-centre guard) as floats: the
-    masks are what :func:`_tangents` needs of the primal solve."""
-    out, (inside, use_centre) = _primal(th, bent, iters, pieces, starts)
-    return out + (inside.astype(jnp.float64), use_centre.astype(jnp.float64))
+    """One pair's 7 outputs (:func:`_with_masks`)."""
+    return _with_masks(*_primal(th, bent, iters, pieces, starts))
 
 
 def _tile_outputs(ths, iters):
     """:func:`_pair` of regular robots for a tile of pairs (leading axis), the Newton
     iterations compacted across the tile (:func:`_primal_tile`)."""
-    out, (inside, use_centre) = _primal_tile(ths, iters)
-    return out + (inside.astype(jnp.float64), use_centre.astype(jnp.float64))
+    return _with_masks(*_primal_tile(ths, iters))
 
 
 def _tangents(th, dth, out, masks, bent):
@@ -408,9 +411,17 @@ def _tiled_pairs(leaves, *, bent, iters, pieces, starts, lanes, loop, min_tiles)
     n = leaves[0].shape[0]
     m = n // (tile * lanes)
     assert m >= min_tiles and m * tile * lanes == n, (n, tile, lanes)
+    return _by_lane(leaves, tile, lanes, functools.partial(loop, vpair=vpair))
+
+
+def _by_lane(arrays, tile, lanes, run):
+    """``run`` over the pairs of ``arrays`` (leading axis ``lanes * m * tile``),
+    reshaped to (m, tile, ...) tiles, ``vmap``-ed over the ``lanes`` leading blocks when
+    there are several; its outputs (m, tile, ...) per lane are flattened back."""
+    n = arrays[0].shape[0]
+    m = n // (tile * lanes)
     lead = (m, tile) if lanes == 1 else (lanes, m, tile)
-    tiles = tuple(x.reshape(lead + x.shape[1:]) for x in leaves)
-    run = functools.partial(loop, vpair=vpair)
+    tiles = tuple(x.reshape(lead + x.shape[1:]) for x in arrays)
     outs = run(tiles) if lanes == 1 else jax.vmap(run)(tiles)
     return tuple(o.reshape((n,) + o.shape[len(lead) :]) for o in outs)
 
@@ -466,25 +477,19 @@ def _clearance_tangents(leaves, dleaves, outs, *, bent, lanes):
     primal, :func:`_num_tiles`) along ``dleaves``, from the primal outputs and masks
     ``outs`` (the 7 arrays of :func:`_pair`): :func:`_tangents`, one ``lax.map`` over
     tiles per lane. No Newton iteration is in this program."""
-    tile = TILE["bent" if bent else "regular"]
-    n = leaves[0].shape[0]
-    m = n // (tile * lanes)
-    lead = (m, tile) if lanes == 1 else (lanes, m, tile)
-    tiles = tuple(
-        tuple(x.reshape(lead + x.shape[1:]) for x in group) for group in (leaves, dleaves, outs)
-    )
+    k, j = len(leaves), len(leaves) + len(dleaves)
 
     def one(th, dth, o):
         return _tangents(th, dth, o[:5], (o[5] > 0.5, o[6] > 0.5), bent)
 
-    def one_tile(args):
-        return jax.vmap(one)(*args)
+    def one_tile(ts):
+        return jax.vmap(one)(ts[:k], ts[k:j], ts[j:])
 
     def run(ts):
         return jax.lax.map(one_tile, ts)
 
-    d = run(tiles) if lanes == 1 else jax.vmap(run)(tiles)
-    return tuple(x.reshape((n,) + x.shape[len(lead) :]) for x in d)
+    tile = TILE["bent" if bent else "regular"]
+    return _by_lane(tuple(leaves) + tuple(dleaves) + tuple(outs), tile, lanes, run)
 
 
 @functools.cache
@@ -709,22 +714,19 @@ def clearance(
     n = int(np.prod(batch)) if batch else 1
     core = [x.shape[len(batch) :] for x in leaves]
     flat = [x.reshape((n,) + c) for x, c in zip(leaves, core, strict=True)]
-    lanes = _lanes()
     tile = TILE["bent" if bent else "regular"]
-    static = dict(
-        bent=bent,
-        iters=jnp.asarray(int(iters), dtype=jnp.int32),
-        pieces=pieces if bent else 1,
-        starts=starts if bent else 1,
-        lanes=lanes,
-    )
-    per_chunk = _chunk_tiles(chunk, tile)
     if n == 0:  # an empty batch: nothing to compute (and no first pair to pad with)
         outs = [jnp.zeros((0,) + core, jnp.float64) for core in ((), (3,), (), (), ())]
     else:
-        batch_fn = _batch_fn(bent, static["pieces"], static["starts"], lanes, per_chunk * tile)
-        outs = batch_fn(tuple(flat), static["iters"])
-    value, point, mult, conv, count = (x[:n] for x in outs[:5])
+        batch_fn = _batch_fn(
+            bent,
+            pieces if bent else 1,
+            starts if bent else 1,
+            _lanes(),
+            _chunk_tiles(chunk, tile) * tile,
+        )
+        outs = batch_fn(tuple(flat), jnp.asarray(int(iters), dtype=jnp.int32))
+    value, point, mult, conv, count = outs[:5]
     return build(
         Clearance,
         value=value.reshape(batch),
