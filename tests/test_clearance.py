@@ -353,10 +353,10 @@ def test_bent_tangents_match_finite_differences(kappa):
     assert abs(float(np.asarray(jac[3])[0])) > 1e-3  # d value / d curvature is not trivial
 
 
-def _second_order_case(bent):
-    robot = (
-        lpjax.BentCuboid((2.0, 1.0, 1.0), 0.3, 8.0) if bent else lpjax.Cuboid((2.0, 1.0, 1.0), 8.0)
-    )
+def _position_value_fn():
+    """(value(x), x0): the clearance value of one regular pair against its robot
+    position."""
+    robot = lpjax.Cuboid((2.0, 1.0, 1.0), 8.0)
     obstacle = lpjax.Cuboid((3.0, 2.0, 1.0), 8.0)
     op = lpjax.Pose(jnp.zeros(3), jnp.array([1.0, 0.0, 0.0, 0.0]))
     q = lpjax.Pose.from_axis_angle((1.0, 2.0, 0.5), 0.7).quaternion
@@ -364,32 +364,38 @@ def _second_order_case(bent):
     def value(x):
         return clearance(robot, lpjax.Pose(x, q), obstacle, op).value
 
-    x0 = jnp.array([5.0, 3.0, 2.0])
+    return value, jnp.array([5.0, 3.0, 2.0])
+
+
+def _fd_hessian(value, x0, h=1e-5):
+    """Central differences of jax.grad(value) at x0, (3, 3)."""
     grad = jax.grad(value)
-    h = 1e-5
-    fd = np.stack(
+    return np.stack(
         [(np.asarray(grad(x0 + h * e)) - np.asarray(grad(x0 - h * e))) / (2 * h) for e in np.eye(3)]
     )
-    return value, x0, fd
 
 
-def _module():
-    return importlib.import_module("lpjax.collision.clearance")
-
-
-def test_eager_derivatives_reuse_the_eager_solver_program():
+def test_eager_derivatives_reuse_the_eager_solver_program(monkeypatch):
     """An eager jax.jvp / jax.grad solves the primal with the one eager program (the
-    batch-level rule) and compiles only the tangent program: no second copy of the
-    Newton solver (``_clearance_flat``), no second eager program."""
-    mod = _module()
-    value, x0, _ = _second_order_case(False)
+    batch-level rule) and compiles only the tangent program: the traced solver
+    (``_clearance_flat``) is never called, and no second eager program is compiled."""
+    mod = importlib.import_module("lpjax.collision.clearance")
+    flat_calls = []
+
+    def spy(*args, **kwargs):
+        flat_calls.append(1)
+        return flat(*args, **kwargs)
+
+    flat = mod._clearance_flat
+    monkeypatch.setattr(mod, "_clearance_flat", spy)
+    value, x0 = _position_value_fn()
     np.asarray(value(x0))
-    eager, flat = mod._clearance_eager._cache_size(), mod._clearance_flat._cache_size()
+    eager = mod._clearance_eager._cache_size()
     _, t = jax.jvp(value, (x0,), (jnp.array([1.0, 0.0, 0.0]),))
     g = jax.grad(value)(x0)
     assert float(t) == pytest.approx(float(g[0]), rel=1e-12, abs=1e-15)
+    assert not flat_calls
     assert mod._clearance_eager._cache_size() == eager
-    assert mod._clearance_flat._cache_size() == flat
 
 
 @pytest.mark.slow  # 30 s of compilation in the default suite (CI 2026-12-24)
@@ -398,7 +404,8 @@ def test_second_derivatives_forward_over_forward():
     again) against finite differences of the gradient. A regular robot only, one
     composition: jacrev(jacfwd) and the bent robot (kappa 0.3) pass too (measured
     2026-12-24), for ~60 s more compilation."""
-    value, x0, fd = _second_order_case(False)
+    value, x0 = _position_value_fn()
+    fd = _fd_hessian(value, x0)
     h = jax.jacfwd(jax.jacfwd(value))(x0)
     np.testing.assert_allclose(np.asarray(h), fd, atol=1e-6 * np.abs(fd).max())
 
@@ -408,7 +415,8 @@ def test_second_derivatives_forward_over_forward():
 def test_second_derivatives_forward_over_reverse():
     """Known defect (the clearance docstring, Gradients): jacfwd(jacrev) differs from the
     finite differences (by 0.2 on this pair); it did before the batch-level rule too."""
-    value, x0, fd = _second_order_case(False)
+    value, x0 = _position_value_fn()
+    fd = _fd_hessian(value, x0)
     np.testing.assert_allclose(np.asarray(jax.hessian(value)(x0)), fd, atol=1e-6 * np.abs(fd).max())
 
 
