@@ -13,7 +13,9 @@ Both are accurate to a few units in the last place over the whole float64 range
 subnormals and special values included), handle 0, negative numbers, inf and NaN
 like ``jnp.log`` / ``jnp.arctan2``, and carry custom JVPs with the exact
 derivatives (``dx / x``; ``(x dy - y dx) / (x^2 + y^2)``), so autodiff of every
-order works as it does for the jnp functions.
+order works as it does for the jnp functions. Their implementations also
+differentiate correctly without those rules, which jax sometimes drops
+(:func:`log`).
 
 Method:
     ``log``: x = 2^e m with m in [sqrt(1/2), sqrt(2)), taken from the bits
@@ -67,6 +69,7 @@ def _horner(z: Array, coefs: tuple[float, ...]) -> Array:
 
 
 _TWO52 = 4503599627370496.0  # 2^52
+_INT64_MIN = -0x8000000000000000  # the bits of -0.0
 _TWO52_BITS = 0x4330000000000000  # the bits of 2^52: OR-ing an integer k < 2^52 in gives 2^52 + k
 
 
@@ -88,12 +91,20 @@ def _log_impl(x: Array) -> Array:
     bits_n = jnp.where(
         sub, jax.lax.bitcast_convert_type(_small_int_to_float(bits), jnp.int64), bits
     )
+    field = (bits_n >> 52) & 0x7FF
     m = jax.lax.bitcast_convert_type(
         (bits_n & 0x000FFFFFFFFFFFFF) | 0x3FF0000000000000, jnp.float64
     )  # [1, 2)
+    # m = x 2^-e exactly, but from the bits, so it carries no derivative. Add one that
+    # is zero in value (x - x = 0 for every finite x; the rest is overwritten below):
+    # slope 2^-e (0 for subnormals and x >= 2^1023, where 1/x is not a normal
+    # number), so that differentiating this implementation itself gives d log = dx / x
+    # to rounding, at every order (why: the docstring of :func:`log`).
+    scale = jax.lax.bitcast_convert_type((2046 - field) << 52, jnp.float64)  # field <= 2046
+    m = m + (x - jax.lax.stop_gradient(x)) * jax.lax.stop_gradient(jnp.where(sub, 0.0, scale))
     big = m > _SQRT2
     m = jnp.where(big, 0.5 * m, m)
-    ef = _small_int_to_float((bits_n >> 52) & 0x7FF) - jnp.where(sub, 1023.0 + 1074.0, 1023.0)
+    ef = _small_int_to_float(field) - jnp.where(sub, 1023.0 + 1074.0, 1023.0)
     ef = ef + jnp.where(big, 1.0, 0.0)
     f = m - 1.0
     s = f / (2.0 + f)
@@ -104,12 +115,30 @@ def _log_impl(x: Array) -> Array:
     special = jnp.where(bits == 0x7FF0000000000000, inf, jnp.nan)
     out = jnp.where(bits >= 0x7FF0000000000000, special, out)  # +inf, NaN
     out = jnp.where(bits < 0, jnp.nan, out)  # negative (or a NaN with the sign bit)
-    return jnp.where(bits & 0x7FFFFFFFFFFFFFFF == 0, -inf, out)  # +-0
+    # +-0, and not a subnormal of either sign: with the float arithmetic on x above,
+    # the plain test (bits & 0x7FF...F) == 0 came out true for subnormal x as compiled
+    # (as if x were 0, which is what XLA:CPU's denormals-are-zero arithmetic sees);
+    # the subnormal ranges, tested on the integers, keep them apart.
+    sub_neg = (bits > _INT64_MIN) & (bits < _INT64_MIN + 0x0010000000000000)
+    zero = (bits_n & 0x7FFFFFFFFFFFFFFF == 0) & ~sub & ~sub_neg
+    return jnp.where(zero, -inf, out)
 
 
 @jax.custom_jvp
 def log(x: Array) -> Array:
-    """Natural logarithm, float64, vectorisable; the same special values as jnp.log."""
+    """Natural logarithm, float64, vectorisable; the same special values as jnp.log.
+
+    The custom JVP gives ``dx / x``. The implementation under it differentiates to the
+    same derivatives by itself (to rounding, every order), because jax does not always
+    use the rule: under forward-over-reverse (``jax.hessian``) through a ``lax.scan``
+    or ``lax.map``, jax 0.10's partial evaluation of the scan re-traces the known part
+    of its body with the per-iteration inputs unknown (``_scan_known_hoisting``),
+    which inlines every custom_jvp function there without its rule, so the outer
+    derivative differentiates the implementation. With the mantissa taken from bits
+    alone that derivative was 0, and ``jax.hessian`` of the clearance value (whose
+    tangent program is such a ``lax.map``) was wrong by more than its size.
+    :func:`atan2` is written in differentiable arithmetic and needs nothing extra.
+    """
     return _log_impl(jnp.asarray(x, jnp.float64))
 
 

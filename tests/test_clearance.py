@@ -411,10 +411,11 @@ def test_second_derivatives_forward_over_forward():
 
 
 @pytest.mark.slow  # 20 s of compilation
-@pytest.mark.xfail(strict=True, reason="forward-over-reverse (jax.hessian) is wrong, see docs")
 def test_second_derivatives_forward_over_reverse():
-    """Known defect (the clearance docstring, Gradients): jacfwd(jacrev) differs from the
-    finite differences (by 0.2 on this pair); it did before the batch-level rule too."""
+    """jax.hessian (jacfwd of jacrev) against finite differences of the gradient. It was
+    off by 0.2 on this pair (entries ~0.1) until the fast log's implementation carried
+    its own derivative: jax drops custom JVP rules inside the tangent program's
+    ``lax.map`` under forward-over-reverse (lpjax._fastmath.log's docstring)."""
     value, x0 = _position_value_fn()
     fd = _fd_hessian(value, x0)
     np.testing.assert_allclose(np.asarray(jax.hessian(value)(x0)), fd, atol=1e-6 * np.abs(fd).max())

@@ -95,3 +95,52 @@ def test_derivatives_are_those_of_the_jnp_functions(order):
             _grad_n(jnp.arctan2, argnum, order, y, x),
             rtol=1e-13,
         )
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_implementations_differentiate_like_the_jnp_functions_without_their_rules(order):
+    """The implementations under the custom JVPs, differentiated directly, as JAX does
+    where it drops a custom rule (next test): the log's exponent and mantissa come
+    from bit operations, which carry no derivative, unless the implementation adds one."""
+    x = jnp.array([1e-100, 1e-3, 0.3, 1.0, 1.4142135, 7.5, 1e30])
+    y = jnp.array([-2.0, 0.5, 1e-8, -3.0, 1.0, 4.0, -1e-3])
+    np.testing.assert_allclose(
+        _grad_n(fm._log_impl, 0, order, x), _grad_n(jnp.log, 0, order, x), rtol=1e-14
+    )
+    for argnum in (0, 1):
+        np.testing.assert_allclose(
+            _grad_n(fm._atan2_impl, argnum, order, y, x),
+            _grad_n(jnp.arctan2, argnum, order, y, x),
+            rtol=1e-12,
+        )
+
+
+@pytest.mark.parametrize("fn", ["log", "atan2"])
+def test_forward_over_reverse_through_a_scan_matches_forward_over_forward(fn):
+    """jax 0.10's partial evaluation of a scan (``_scan_known_hoisting``) re-traces the
+    known part of the body with its per-iteration inputs unknown, which inlines a
+    custom_jvp function without its rule; the outer derivative of ``jax.hessian`` then
+    differentiates the implementation. With a log whose mantissa carried no derivative,
+    this Hessian was off by 0.39 on entries up to 0.38."""
+    f1 = {
+        "log": lambda z: fm.log(jnp.sum(z * z)),
+        "atan2": lambda z: fm.atan2(z[0], z[1] + z[2]),
+    }[fn]
+
+    def one(z, c):
+        return jnp.sum(jax.grad(lambda w: jnp.exp(0.5 * f1(w + c)))(z) * c)
+
+    rng = np.random.default_rng(0)
+    c = jnp.asarray(rng.normal(size=(2, 4, 3)))
+
+    def total(x):
+        z = jnp.broadcast_to(x, (2, 4, 3)) + 0.1 * c
+        return jnp.sum(jax.lax.map(lambda zc: jax.vmap(one)(*zc), (z, c)))
+
+    x0 = jnp.array([3.0, 1.5, -0.5])
+    np.testing.assert_allclose(
+        np.asarray(jax.hessian(total)(x0)),
+        np.asarray(jax.jacfwd(jax.jacfwd(total))(x0)),
+        rtol=1e-12,
+        atol=1e-14,
+    )

@@ -364,3 +364,49 @@ def test_level_and_grad_of_a_million_points_needs_bounded_temporary_memory(shape
     compiled = jax.jit(lambda s, v: s.level_and_grad(v)).lower(shape, pts).compile()
     temp = compiled.memory_analysis().temp_size_in_bytes
     assert temp < 12e6, temp
+
+
+def _scanned_level_and_grad(kind):
+    """f(theta): the level of a shape with exponent theta[3], summed over 8 points
+    shifted by theta[:3], in a ``lax.map`` over two tiles of 4 points."""
+    pts = jnp.asarray(np.random.default_rng(0).normal(size=(2, 4, 3)))
+
+    def f(theta):
+        hl = jnp.array([2.0, 1.0, 1.0])
+        shape = Cuboid(hl, theta[3]) if kind == "cuboid" else BentCuboid(hl, 0.3, theta[3])
+
+        return jnp.sum(jax.lax.map(lambda w: shape.level(w + theta[None, :3]), pts))
+
+    return f
+
+
+@pytest.mark.parametrize(
+    ("kind", "p"),
+    [("cuboid", 8.5), pytest.param("bent", 8.0, marks=pytest.mark.slow)],  # bent: 12 s
+)
+def test_hessian_through_a_scan_is_forward_over_forward(kind, p):
+    """jax.hessian (forward over reverse) through a ``lax.map`` equals jacfwd(jacfwd).
+    jax drops custom JVP rules inside a scan there (lpjax._fastmath.log's docstring);
+    the fast log's own implementation now carries the derivative. Before, the position
+    block was off by 12.4 (cuboid; entries up to 6.8) and 4.4 (bent; up to 5.4). The
+    exponent's row is checked for a non-integer p only (next test)."""
+    f = _scanned_level_and_grad(kind)
+    theta = jnp.array([0.1, -0.2, 0.3, p])
+    a, b = np.asarray(jax.hessian(f)(theta)), np.asarray(jax.jacfwd(jax.jacfwd(f))(theta))
+    rows = slice(None) if p != round(p) else slice(0, 3)
+    np.testing.assert_allclose(
+        a[rows, rows], b[rows, rows], rtol=1e-12, atol=1e-12 * np.abs(b).max()
+    )
+
+
+@pytest.mark.xfail(
+    strict=True, raises=AssertionError, reason="integer p: squarings carry no d/dp without a rule"
+)
+def test_hessian_through_a_scan_in_an_integer_exponent():
+    """Known limitation (lpjax.geometry.lp docstring): for an integer p the powers are
+    repeated squarings, whose implementation has no derivative in p; where jax drops
+    their custom rule (forward over reverse through a scan) d/dp is lost."""
+    f = _scanned_level_and_grad("cuboid")
+    theta = jnp.array([0.1, -0.2, 0.3, 8.0])
+    a, b = np.asarray(jax.hessian(f)(theta)), np.asarray(jax.jacfwd(jax.jacfwd(f))(theta))
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())

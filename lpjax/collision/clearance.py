@@ -59,12 +59,13 @@ whole batch: its primal is solved as an undifferentiated call would solve it
 separate program without the Newton iterations, compiled per bucket of batch
 sizes (about 6 s for a bent robot on a 2-core CPU, against ~30 s for a second
 copy of the solver). Second derivatives (tested by ``make test-slow`` only):
-``jax.jacfwd(jax.jacfwd(f))`` and ``jax.jacrev(jax.jacfwd(f))`` agree with finite
-differences of the gradient;
-**forward-over-reverse, ``jax.jacfwd(jax.jacrev(f))`` and so ``jax.hessian``,
-does not** (0.2 off on a pair whose Hessian entries are ~0.1; the same before
-the rule moved to the batch level; with the tangent tiles vmapped instead of a
-``lax.map`` it agrees, the cause is not found yet): use forward-over-forward.
+``jax.hessian``, ``jax.jacfwd(jax.jacfwd(f))`` and ``jax.jacrev(jax.jacfwd(f))``
+agree with finite differences of the gradient and with each other, in the poses,
+the curvature and both exponents (regular and bent robots, 2026-12-24). The
+tangent program is a ``lax.map``, inside which jax 0.10 drops the custom JVP
+rules of the kernels under forward-over-reverse (:func:`lpjax._fastmath.log`);
+``jax.hessian`` was wrong here until the fast log's implementation carried its own
+derivative.
 
 Batching: every leaf (poses, shape parameters) may carry leading batch axes;
 they are broadcast against each other explicitly (mismatch -> ``ValueError``).

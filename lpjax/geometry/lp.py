@@ -35,6 +35,12 @@ and one around the whole kernel in the kernels of the shape methods' large batch
 coordinates are guarded with a double where (no log 0 is formed), and the powers
 carry a custom JVP written with powers (d r^e = e r^(e-1) dr + r^e log r de), so
 derivatives in x, sigma and p are exact, finite and well scaled to every order.
+One exception: under forward-over-reverse (``jax.hessian``) through a ``lax.scan`` /
+``lax.map``, jax drops the custom rules (:func:`lpjax._fastmath.log`) and
+differentiates the implementations; they give the same derivatives in x and sigma,
+and in p for a non-integer p, but the repeated squarings of an integer p carry no
+derivative in p, so the p row of such a Hessian is wrong (use
+``jax.jacfwd(jax.jacfwd(f))`` there; tests/test_shapes.py pins this).
 
 Inputs broadcast explicitly: ``x`` (..., n), ``sigma`` (..., n), ``p`` (...), so the
 functions are safe under ``jax_numpy_rank_promotion="raise"``. The n coordinates are
