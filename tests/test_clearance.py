@@ -421,6 +421,35 @@ def test_second_derivatives_forward_over_reverse():
     np.testing.assert_allclose(np.asarray(jax.hessian(value)(x0)), fd, atol=1e-6 * np.abs(fd).max())
 
 
+@pytest.mark.slow  # ~70 s of compilation
+def test_second_derivatives_bent_in_pose_curvature_and_exponents():
+    """The 6 x 6 Hessian of a bent pair's value in (position, curvature, obstacle p,
+    robot p): jax.hessian equals jacfwd(jacfwd), and both equal finite differences of
+    the gradient (measured 2026-12-24: 2e-16 and 3e-10 apart, entries up to 0.34)."""
+    op = lpjax.Pose(jnp.zeros(3), jnp.array([1.0, 0.0, 0.0, 0.0]))
+    q = lpjax.Pose.from_axis_angle((1.0, 2.0, 0.5), 0.7).quaternion
+
+    def value(th):
+        robot = lpjax.BentCuboid((2.0, 1.0, 1.0), th[3], th[5])
+        obstacle = lpjax.Cuboid((3.0, 2.0, 1.0), th[4])
+        return clearance(robot, lpjax.Pose(th[:3], q), obstacle, op).value
+
+    th0 = jnp.array([5.0, 3.0, 2.0, 0.3, 8.0, 7.5])
+    grad, h = jax.grad(value), 1e-5
+    fd = np.stack(
+        [
+            (np.asarray(grad(th0 + h * e)) - np.asarray(grad(th0 - h * e))) / (2 * h)
+            for e in np.eye(6)
+        ]
+    )
+    fwd_rev = np.asarray(jax.hessian(value)(th0))
+    fwd_fwd = np.asarray(jax.jacfwd(jax.jacfwd(value))(th0))
+    scale = np.abs(fd).max()
+    assert scale > 0.1
+    np.testing.assert_allclose(fwd_rev, fwd_fwd, atol=1e-12 * scale)
+    np.testing.assert_allclose(fwd_fwd, fd, atol=1e-6 * scale)
+
+
 def test_batch_broadcasting_matches_single_calls():
     robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
     rng = np.random.default_rng(0)
