@@ -82,19 +82,23 @@ def _grad_n(f, argnum, order, *args):
     return jax.vmap(g)(*args)
 
 
+def _assert_derivatives_like_jnp(log, atan2, order, x, y, atan2_rtol):
+    """The order-th derivatives of ``log`` at x and of ``atan2`` at (y, x), in each
+    argument, equal those of jnp.log / jnp.arctan2."""
+    np.testing.assert_allclose(_grad_n(log, 0, order, x), _grad_n(jnp.log, 0, order, x), rtol=1e-14)
+    for argnum in (0, 1):
+        np.testing.assert_allclose(
+            _grad_n(atan2, argnum, order, y, x),
+            _grad_n(jnp.arctan2, argnum, order, y, x),
+            rtol=atan2_rtol,
+        )
+
+
 @pytest.mark.parametrize("order", [1, 2])
 def test_derivatives_are_those_of_the_jnp_functions(order):
     x = jnp.array([1e-3, 0.3, 1.0, 7.5, 1e200])
     y = jnp.array([-2.0, 0.5, 1e-8, -3.0, 1.0])
-    np.testing.assert_allclose(
-        _grad_n(fm.log, 0, order, x), _grad_n(jnp.log, 0, order, x), rtol=1e-14
-    )
-    for argnum in (0, 1):
-        np.testing.assert_allclose(
-            _grad_n(fm.atan2, argnum, order, y, x),
-            _grad_n(jnp.arctan2, argnum, order, y, x),
-            rtol=1e-13,
-        )
+    _assert_derivatives_like_jnp(fm.log, fm.atan2, order, x, y, atan2_rtol=1e-13)
 
 
 @pytest.mark.parametrize("order", [1, 2, 3])
@@ -104,15 +108,7 @@ def test_implementations_differentiate_like_the_jnp_functions_without_their_rule
     from bit operations, which carry no derivative, unless the implementation adds one."""
     x = jnp.array([1e-100, 1e-3, 0.3, 1.0, 1.4142135, 7.5, 1e30])
     y = jnp.array([-2.0, 0.5, 1e-8, -3.0, 1.0, 4.0, -1e-3])
-    np.testing.assert_allclose(
-        _grad_n(fm._log_impl, 0, order, x), _grad_n(jnp.log, 0, order, x), rtol=1e-14
-    )
-    for argnum in (0, 1):
-        np.testing.assert_allclose(
-            _grad_n(fm._atan2_impl, argnum, order, y, x),
-            _grad_n(jnp.arctan2, argnum, order, y, x),
-            rtol=1e-12,
-        )
+    _assert_derivatives_like_jnp(fm._log_impl, fm._atan2_impl, order, x, y, atan2_rtol=1e-12)
 
 
 @pytest.mark.parametrize("fn", ["log", "atan2"])
