@@ -101,7 +101,8 @@ def test_derivatives_are_those_of_the_jnp_functions(order):
     _assert_derivatives_like_jnp(fm.log, fm.atan2, order, x, y, atan2_rtol=1e-13)
 
 
-@pytest.mark.parametrize("order", [1, 2, 3])
+# order 3: 12-17 s of compilation (nested grads of the series), so make test-slow only
+@pytest.mark.parametrize("order", [1, 2, pytest.param(3, marks=pytest.mark.slow)])
 def test_implementations_differentiate_like_the_jnp_functions_without_their_rules(order):
     """The implementations under the custom JVPs, differentiated directly, as JAX does
     where it drops a custom rule (next test): the log's exponent and mantissa come
