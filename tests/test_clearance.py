@@ -368,10 +368,13 @@ def _position_value_fn():
 
 
 def _fd_hessian(value, x0, h=1e-5):
-    """Central differences of jax.grad(value) at x0, (3, 3)."""
+    """Central differences of jax.grad(value) at x0 (a vector of n), (n, n)."""
     grad = jax.grad(value)
     return np.stack(
-        [(np.asarray(grad(x0 + h * e)) - np.asarray(grad(x0 - h * e))) / (2 * h) for e in np.eye(3)]
+        [
+            (np.asarray(grad(x0 + h * e)) - np.asarray(grad(x0 - h * e))) / (2 * h)
+            for e in np.eye(x0.shape[0])
+        ]
     )
 
 
@@ -435,13 +438,7 @@ def test_second_derivatives_bent_in_pose_curvature_and_exponents():
         return clearance(robot, lpjax.Pose(th[:3], q), obstacle, op).value
 
     th0 = jnp.array([5.0, 3.0, 2.0, 0.3, 8.0, 7.5])
-    grad, h = jax.grad(value), 1e-5
-    fd = np.stack(
-        [
-            (np.asarray(grad(th0 + h * e)) - np.asarray(grad(th0 - h * e))) / (2 * h)
-            for e in np.eye(6)
-        ]
-    )
+    fd = _fd_hessian(value, th0)
     fwd_rev = np.asarray(jax.hessian(value)(th0))
     fwd_fwd = np.asarray(jax.jacfwd(jax.jacfwd(value))(th0))
     scale = np.abs(fd).max()
