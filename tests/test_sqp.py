@@ -23,7 +23,7 @@ from lpjax.solvers import (
     solve,
     solve_ipopt,
 )
-from lpjax.solvers.sqp import _SQP, _BandedPD, _sign_constrained_lstsq
+from lpjax.solvers.sqp import _SQP, _BandedPD, _Gram, _sign_constrained_lstsq, _SymLayout
 
 # ------------------------------------------------------------------ Hock-Schittkowski
 
@@ -714,15 +714,23 @@ def _arrow_band(rng, n, bw, n_dense):
     return sp.csc_matrix(pat + pat.T + sp.identity(n)) != 0
 
 
+def _upper_coords(pat):
+    U = sp.csc_matrix(sp.triu(pat, format="csc"))
+    U.sort_indices()
+    return U.indices.astype(np.int64), np.repeat(np.arange(U.shape[1]), np.diff(U.indptr))
+
+
 def test_banded_pd_test_agrees_with_eigenvalues_and_superlu():
     """_BandedPD (banded Cholesky after a reverse Cuthill-McKee order, dense columns
-    last with a Schur complement) gives the same verdict as the eigenvalues and the
-    SuperLU LDL^T test on definite, barely indefinite and indefinite matrices."""
+    last with a Schur complement), called with a matrix's upper-triangle values, gives
+    the same verdict as the eigenvalues and the SuperLU LDL^T test on definite, barely
+    indefinite and indefinite matrices."""
     rng = np.random.default_rng(3)
     verdicts = {True: 0, False: 0}
     for n, bw, n_dense in [(60, 4, 0), (80, 6, 1), (120, 5, 3), (200, 8, 2)]:
         pat = _arrow_band(rng, n, bw, n_dense)
-        chk = _BandedPD(pat)
+        ur, uc = _upper_coords(pat)
+        chk = _BandedPD(n, ur, uc)
         assert chk.usable and chk.k == n_dense and chk.bw <= 4 * bw + 2, (chk.bw, chk.k)
         r, c = pat.nonzero()
         for _ in range(6):
@@ -733,19 +741,40 @@ def test_banded_pd_test_agrees_with_eigenvalues_and_superlu():
             for shift in (-w.min() + 1e-3, -w.min() - 1e-3, -w.min() + 1.0, 0.0):
                 M = sp.csc_matrix(A + shift * sp.identity(n))
                 truth = bool(np.linalg.eigvalsh(M.toarray()).min() > 0)
-                assert chk(M) is truth
+                assert chk(M.toarray()[ur, uc]) is truth
                 assert _SQP._is_pd(M) is truth
                 verdicts[truth] += 1
-        # an entry outside the pattern's band: no verdict (the caller uses SuperLU)
-        in_band = chk.inv < chk.ns
-        gap = np.abs(chk.inv[:, None] - chk.inv[None, :]) * ~pat.toarray()
-        gap[~in_band] = 0
-        gap[:, ~in_band] = 0
-        fi, fj = np.unravel_index(np.argmax(gap), (n, n))
-        assert gap[fi, fj] > chk.bw
-        E = sp.csc_matrix(([1.0, 1.0], ([fi, fj], [fj, fi])), shape=(n, n))
-        assert chk(sp.csc_matrix(10.0 * n * sp.identity(n) + E)) is None
     assert min(verdicts.values()) >= 20, verdicts
+
+
+def test_symmetric_layout_and_gram_values_match_scipy():
+    """The SQP's fixed-pattern assembly: _SymLayout.full rebuilds the symmetric matrix
+    from its upper-triangle values, and _Gram gives the upper-triangle values of
+    J^T diag(w) J over all rows and over a subset of rows, and the rows' squared
+    norms, as scipy's sparse products do."""
+    rng = np.random.default_rng(5)
+    m, n = 70, 45
+    J = sp.random(m, n, density=0.12, random_state=7, format="csc")
+    J.data = rng.standard_normal(J.nnz)
+    pat = sp.csc_matrix(J.T @ J + sp.identity(n)) != 0
+    ur, uc = _upper_coords(pat)
+    vals = rng.standard_normal(ur.size)
+    ref = sp.csc_matrix((vals, (ur, uc)), shape=(n, n))
+    ref = (ref + sp.triu(ref, k=1).T).toarray()
+    full = _SymLayout(n, ur, uc).full(vals)
+    assert np.array_equal(full.toarray(), ref)
+    g = _Gram(J, uc * n + ur, n)
+    w = rng.random(m)
+    rows = np.sort(rng.choice(m, 30, replace=False))
+    w_sub = np.zeros(m)
+    w_sub[rows] = w[rows]
+    for got, wd in ((g.values(J.data, w), w), (g.values(J.data, w, rows), w_sub)):
+        want = (J.T @ sp.diags(wd) @ J).toarray()[ur, uc]
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)
+        assert np.count_nonzero(want) > 50
+    np.testing.assert_allclose(
+        g.row_norms2(J.data), np.asarray(J.multiply(J).sum(axis=1)).ravel(), rtol=1e-15
+    )
 
 
 @pytest.mark.parametrize("refine_steps, exact", [(20, True), (0, False)])

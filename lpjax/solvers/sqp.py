@@ -161,6 +161,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import weakref
 from typing import Any
 
 import jax
@@ -566,8 +567,18 @@ def _sign_constrained_lstsq(
     for _ in range(max_drop + 1):
         idx = np.flatnonzero(keep)
         Ak = A[:, idx]
-        K = sp.bmat(
-            [[sp.identity(n), Ak], [Ak.T, -1e-12 * scale * sp.identity(idx.size)]], format="csc"
+        # K from triplets (sp.bmat cost ~2 ms a call on paper-rigid)
+        Ac = Ak.tocoo()
+        kk, dg = idx.size, np.arange(n + idx.size)
+        K = sp.csc_matrix(
+            (
+                np.concatenate([np.ones(n), Ac.data, Ac.data, np.full(kk, -1e-12 * scale)]),
+                (
+                    np.concatenate([dg[:n], Ac.row, n + Ac.col, dg[n:]]),
+                    np.concatenate([dg[:n], n + Ac.col, Ac.row, dg[n:]]),
+                ),
+            ),
+            shape=(n + kk, n + kk),
         )
         try:
             lu = spla.splu(K)
@@ -598,32 +609,65 @@ def _sign_constrained_lstsq(
     return w
 
 
+class _SymLayout:
+    """Full symmetric CSC matrices from the values of one fixed upper-triangle pattern.
+
+    ``rows``, ``cols`` (``rows <= cols``) are the pattern's coordinates; value ``k`` of
+    a value vector belongs to ``(rows[k], cols[k])`` and to its mirror image. The
+    full structure and the map from its entries to the values are built once, so a
+    matrix costs one gather (no sparse addition, transpose or format conversion per
+    matrix, which cost ~1 ms a time in the SQP's convexification loop).
+    """
+
+    def __init__(self, n: int, rows: np.ndarray, cols: np.ndarray) -> None:
+        if np.any(rows > cols):
+            raise AssertionError("_SymLayout takes upper-triangle coordinates")
+        ids = np.arange(1, rows.size + 1, dtype=np.float64)
+        U = sp.csc_matrix(sp.coo_matrix((ids, (rows, cols)), shape=(n, n)))
+        if U.nnz != rows.size:
+            raise AssertionError("duplicate coordinates in _SymLayout")
+        F = sp.csc_matrix(U + sp.triu(U, k=1, format="csc").T)
+        F.sort_indices()
+        self.n = n
+        self.indices, self.indptr = F.indices, F.indptr
+        self.map = F.data.astype(np.int64) - 1
+
+    def full(self, vals: np.ndarray) -> sp.csc_matrix:
+        """The full symmetric matrix with upper-triangle values ``vals``."""
+        # (own index arrays: a caller's in-place edit, e.g. eliminate_zeros, must not
+        # reach the layout)
+        return sp.csc_matrix(
+            (vals[self.map], self.indices.copy(), self.indptr.copy()), shape=(self.n, self.n)
+        )
+
+
 class _BandedPD:
     r"""Positive-definiteness test by a banded Cholesky factorisation (LAPACK ``pbtrf``).
 
-    Built once per sparsity pattern (the union of every matrix the SQP tests): rows
-    and columns with more than ``max(32, 4 x median)`` entries (e.g. a free final
-    time) are *dense* and ordered last, the others by reverse Cuthill-McKee, which
-    leaves the B-spline transcription's Hessians a narrow band (half-bandwidth 43 for
-    paper-rigid's n = 426). With that order, ``M = [[A, B], [B^T, C]]`` (``A``
-    banded) is positive definite iff ``A`` is and so is the Schur complement
-    ``C - B^T A^-1 B`` (dense, one row per dense column). The Cholesky factorisation
-    stops at the first non-positive pivot, so an indefinite matrix costs less than a
-    definite one; against SuperLU's symmetric-mode ``LDL^T`` the answer is the same
-    (all 281 tests of a paper-rigid solve, 2026-12-14) at about half the time.
-    ``usable`` is False where the band is not narrow (half-bandwidth above
-    ``max(8, n // 4)``) or more than 64 columns are dense: the caller keeps SuperLU
-    there.
+    Built once per sparsity pattern (the union of every matrix the SQP tests), and
+    called with the values of that pattern's upper triangle (``rows <= cols``, in
+    the given order): rows and columns with more than ``max(32, 4 x median)``
+    entries (e.g. a free final time) are *dense* and ordered last, the others by
+    reverse Cuthill-McKee, which leaves the B-spline transcription's Hessians a
+    narrow band (half-bandwidth 43 for paper-rigid's n = 426). With that order,
+    ``M = [[A, B], [B^T, C]]`` (``A`` banded) is positive definite iff ``A`` is and
+    so is the Schur complement ``C - B^T A^-1 B`` (dense, one row per dense
+    column). Where each value goes (band, ``B`` or ``C``) is computed once. The
+    Cholesky factorisation stops at the first non-positive pivot, so an indefinite
+    matrix costs less than a definite one; against SuperLU's symmetric-mode
+    ``LDL^T`` the answer is the same (all 281 tests of a paper-rigid solve,
+    2026-12-14) at about half the time. ``usable`` is False where the band is not
+    narrow (half-bandwidth above ``max(8, n // 4)``) or more than 64 columns are
+    dense: the caller keeps SuperLU there.
     """
 
-    def __init__(self, pattern: Any) -> None:
+    def __init__(self, n: int, rows: np.ndarray, cols: np.ndarray) -> None:
         from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-        S = sp.csr_matrix(pattern, dtype=bool)
-        n = S.shape[0]
         self.usable = False
         if n == 0:
             return
+        S = sp.csr_matrix((np.ones(rows.size, dtype=bool), (rows, cols)), shape=(n, n), dtype=bool)
         S = sp.csr_matrix(S + S.T + sp.identity(n, dtype=bool, format="csr"))
         deg = np.diff(S.indptr)
         dense = deg > max(32, 4 * int(np.median(deg)))
@@ -632,43 +676,39 @@ class _BandedPD:
         perm = np.concatenate([rest[order], np.flatnonzero(dense)])
         self.inv = np.empty(n, dtype=np.int64)
         self.inv[perm] = np.arange(n)
-        c = S.tocoo()
-        i, j = self.inv[c.row], self.inv[c.col]
-        self.ns = int(rest.size)
-        self.k = n - self.ns
-        inside = (i < self.ns) & (j < self.ns)
-        self.bw = int(np.max(np.abs(i[inside] - j[inside]), initial=0))
+        self.ns = ns = int(rest.size)
+        self.k = n - ns
+        # each value's place in the lower triangle of the permuted matrix
+        a, b = self.inv[rows], self.inv[cols]
+        i, j = np.maximum(a, b), np.minimum(a, b)
+        band = i < ns
+        self.bw = int(np.max(i[band] - j[band], initial=0))
         self.usable = self.bw <= max(8, n // 4) and self.k <= 64
+        self.band = np.flatnonzero(band)
+        self.band_at = (i[band] - j[band], j[band])
+        rb = ~band & (j < ns)
+        self.b_sel = np.flatnonzero(rb)
+        self.b_at = (j[rb], i[rb] - ns)
+        rc = ~band & (j >= ns)
+        self.c_sel = np.flatnonzero(rc)
+        self.c_at = (i[rc] - ns, j[rc] - ns)
 
-    def __call__(self, M: sp.csc_matrix) -> bool | None:
-        """True / False, or None when ``M`` has an entry outside the built band."""
+    def __call__(self, vals: np.ndarray) -> bool:
+        """Whether the symmetric matrix with these upper-triangle values is positive
+        definite."""
         import scipy.linalg as sla
 
-        if not M.has_canonical_format:
-            M = M.copy()
-            M.sum_duplicates()
-        i = self.inv[M.indices]
-        j = np.repeat(self.inv, np.diff(M.indptr))
-        low = i >= j
-        i, j, d = i[low], j[low], M.data[low]
-        ns, bw = self.ns, self.bw
-        band = i < ns
-        ib, jb = i[band], j[band]
-        if np.any(ib - jb > bw):
-            return None
-        ab = np.zeros((bw + 1, ns))
-        ab[ib - jb, jb] = d[band]
+        ab = np.zeros((self.bw + 1, self.ns))
+        ab[self.band_at] = vals[self.band]
         cb, info = sla.lapack.dpbtrf(ab, lower=1)
         if info != 0:
             return False
         if self.k:
             k = self.k
-            rb = ~band & (j < ns)
-            B = np.zeros((ns, k))
-            B[j[rb], i[rb] - ns] = d[rb]
-            rc = ~band & (j >= ns)
+            B = np.zeros((self.ns, k))
+            B[self.b_at] = vals[self.b_sel]
             C = np.zeros((k, k))
-            C[i[rc] - ns, j[rc] - ns] = d[rc]
+            C[self.c_at] = vals[self.c_sel]
             C = C + np.tril(C, -1).T
             Y, info = sla.lapack.dpbtrs(cb, B, lower=1)
             if info != 0:
@@ -680,6 +720,107 @@ class _BandedPD:
         return True
 
 
+class _Gram:
+    r"""Upper-triangle values of :math:`\sum_{r \in R} w_r a_r a_r^\top` (rows ``a_r`` of
+    a Jacobian with a fixed CSC pattern) in a fixed upper-triangle layout.
+
+    Every pair of non-zeros that share a row is listed once (grouped by row), with
+    the place of its product in the layout; a sum over any set of rows is then one
+    weighted ``bincount`` (no sparse products, transposes or format conversions).
+    """
+
+    def __init__(self, pattern: sp.csc_matrix, keys: np.ndarray, n: int) -> None:
+        m = pattern.shape[0]
+        rows = pattern.indices.astype(np.int64)
+        cols = np.repeat(np.arange(pattern.shape[1], dtype=np.int64), np.diff(pattern.indptr))
+        self.m, self.rows = m, rows
+        order = np.argsort(rows, kind="stable")  # by row, columns ascending within a row
+        ptr = np.zeros(m + 1, dtype=np.int64)
+        np.cumsum(np.bincount(rows, minlength=m), out=ptr[1:])
+        row_s = rows[order]
+        # entry g (sorted) pairs with g, g + 1, ..., the end of its row
+        cnt = ptr[row_s + 1] - np.arange(order.size)
+        first = np.repeat(np.arange(order.size), cnt)
+        starts = np.repeat(np.cumsum(cnt) - cnt, cnt)
+        second = first + (np.arange(first.size) - starts)
+        self.k1, self.k2 = order[first], order[second]
+        self.pair_row = row_s[first]
+        self.pair_ptr = np.zeros(m + 1, dtype=np.int64)
+        np.cumsum(np.bincount(self.pair_row, minlength=m), out=self.pair_ptr[1:])
+        # layout keys are col * n + row, ascending in CSC order; here row <= col
+        want = cols[self.k2] * n + cols[self.k1]
+        self.pos = np.searchsorted(keys, want)
+        found = keys[np.minimum(self.pos, keys.size - 1)] == want if keys.size else want < 0
+        if not np.all(found):
+            raise AssertionError("_Gram: a product outside the layout")
+        self.size = keys.size
+
+    def row_norms2(self, data: np.ndarray) -> np.ndarray:
+        """Squared norm of every row."""
+        return np.bincount(self.rows, weights=data * data, minlength=self.m)
+
+    def values(self, data: np.ndarray, w: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        r"""Layout values of :math:`\sum_r w_r a_r a_r^\top` over ``rows`` (default: all;
+        ``w`` is indexed by row number)."""
+        if rows is None:
+            sel = slice(None)
+        else:
+            lens = self.pair_ptr[rows + 1] - self.pair_ptr[rows]
+            starts = np.repeat(self.pair_ptr[rows] - (np.cumsum(lens) - lens), lens)
+            sel = starts + np.arange(int(lens.sum()))
+        k1, k2, r = self.k1[sel], self.k2[sel], self.pair_row[sel]
+        return np.bincount(self.pos[sel], weights=w[r] * data[k1] * data[k2], minlength=self.size)
+
+
+class _HessianLayout:
+    r"""The sparse SQP's Hessian layout for one compiled NLP (built once per NLP and
+    augmentation setting, :func:`_hessian_layout`): the upper-triangle pattern of the
+    QP's P (the union of the Lagrangian Hessian and, with augmentation, of
+    :math:`J^\top J`), the place of the Hessian's values in it, the symmetric
+    assembly, the banded positive-definiteness test and the Gram structures of the
+    two Jacobians."""
+
+    def __init__(self, cnlp: CompiledNLP, augment: bool) -> None:
+        n = cnlp.n
+        pat = cnlp.hess_pattern
+        if augment:
+            jp = sp.vstack([cnlp.jac_eq_pattern, cnlp.jac_in_pattern]).astype(np.float64)
+            jtj = sp.triu(sp.csc_matrix(jp.T @ jp), format="csc")
+            union = sp.csc_matrix((pat.astype(np.float64) + jtj) != 0)
+            if union.nnz <= max(4 * pat.nnz, 20 * n):
+                pat = union
+            else:
+                augment = False
+        self.augment = augment
+        pat = sp.csc_matrix(pat)
+        pat.sort_indices()
+        self.h_r = pat.indices.astype(np.int64)
+        self.h_c = np.repeat(np.arange(n, dtype=np.int64), np.diff(pat.indptr))
+        self.sym = _SymLayout(n, self.h_r, self.h_c)
+        self.banded_pd = _BandedPD(n, self.h_r, self.h_c)
+        keys = self.h_c * n + self.h_r
+        hp = cnlp.hess_pattern
+        hp_r = hp.indices.astype(np.int64)
+        hp_c = np.repeat(np.arange(n, dtype=np.int64), np.diff(hp.indptr))
+        self.h_map = np.searchsorted(keys, hp_c * n + hp_r)
+        self.gram_e = self.gram_i = None
+        if augment:
+            self.gram_e = _Gram(cnlp.jac_eq_pattern, keys, n)
+            self.gram_i = _Gram(cnlp.jac_in_pattern, keys, n)
+
+
+_LAYOUTS: weakref.WeakKeyDictionary[Any, dict[bool, _HessianLayout]] = weakref.WeakKeyDictionary()
+
+
+def _hessian_layout(cnlp: CompiledNLP, augment: bool) -> _HessianLayout:
+    """:class:`_HessianLayout` of ``cnlp``, kept while ``cnlp`` lives (a planner
+    solves one NLP several times: stages, re-solves)."""
+    per = _LAYOUTS.setdefault(cnlp, {})
+    if augment not in per:
+        per[augment] = _HessianLayout(cnlp, augment)
+    return per[augment]
+
+
 class _QP:
     """An OSQP problem whose P (upper triangle) and A patterns are fixed."""
 
@@ -689,6 +830,8 @@ class _QP:
         self.n, self.m = n, m
         self.p_ind, self.p_ptr, self.p_perm = _assemble((n, n), p_blocks)
         self.a_ind, self.a_ptr, self.a_perm = _assemble((m, n), a_blocks)
+        p_cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(self.p_ptr))
+        self.p_sym = _SymLayout(n, self.p_ind.astype(np.int64), p_cols)
         self.settings = settings
         self.solver: osqp.OSQP | None = None
         self.y_last: np.ndarray | None = None
@@ -700,8 +843,7 @@ class _QP:
         self, px: np.ndarray, ax: np.ndarray, l: np.ndarray, u: np.ndarray
     ) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray, np.ndarray]:
         """(full symmetric P, A, l, u) with OSQP's infinities, for the exact refinement."""
-        P = sp.csc_matrix((px, self.p_ind, self.p_ptr), shape=(self.n, self.n))
-        P = sp.csc_matrix(P + sp.triu(P, k=1, format="csc").T)
+        P = self.p_sym.full(px)
         A = sp.csc_matrix((ax, self.a_ind, self.a_ptr), shape=(self.m, self.n))
         return P, A, np.maximum(l, -_OSQP_INF), np.minimum(u, _OSQP_INF)
 
@@ -911,31 +1053,16 @@ class _SQP:
         self.augment = False
         self.banded_pd: _BandedPD | None = None
         if not self.dense_h:
-            pat = cnlp.hess_pattern
-            self.augment = opts.augment and (me + mi) > 0
-            if self.augment:
-                jp = sp.vstack([cnlp.jac_eq_pattern, cnlp.jac_in_pattern]).astype(np.float64)
-                jtj = sp.triu(sp.csc_matrix(jp.T @ jp), format="csc")
-                union = sp.csc_matrix((pat.astype(np.float64) + jtj) != 0)
-                if union.nnz <= max(4 * pat.nnz, 20 * n):
-                    pat = union
-                else:
-                    self.augment = False
-            pat = sp.csc_matrix(pat)
-            pat.sort_indices()
-            self.banded_pd = _BandedPD(pat)
-            self.h_r = pat.indices.astype(np.int64)
-            self.h_c = np.repeat(np.arange(n), np.diff(pat.indptr))
-            hp = cnlp.hess_pattern
-            self.hp_r = hp.indices.astype(np.int64)
-            self.hp_c = np.repeat(np.arange(n), np.diff(hp.indptr))
-            ids = np.arange(1, self.h_r.size + 1, dtype=np.float64)
-            pos = sp.csc_matrix((ids, pat.indices, pat.indptr), shape=(n, n))
-            self.h_map = np.asarray(pos[self.hp_r, self.hp_c]).ravel().astype(np.int64) - 1
+            lay = _hessian_layout(cnlp, bool(opts.augment and (me + mi) > 0))
+            self.augment = lay.augment
+            self.h_r, self.h_c, self.h_map = lay.h_r, lay.h_c, lay.h_map
+            self.sym, self.banded_pd = lay.sym, lay.banded_pd
+            self.gram_e, self.gram_i = lay.gram_e, lay.gram_i
         self.h_diag = np.flatnonzero(self.h_r == self.h_c)
         self.h_diag = self.h_diag[np.argsort(self.h_r[self.h_diag])]
         er, ec = self._coords(cnlp.jac_eq_pattern)
         ir, ic = self._coords(cnlp.jac_in_pattern)
+        self.je_rc, self.ji_rc = (er, ec), (ir, ic)
         self.je_pat, self.ji_pat = cnlp.jac_eq_pattern, cnlp.jac_in_pattern
         settings = dict(opts.osqp_settings)
         # normal QP: rows [eq; in; bounded vars]
@@ -1033,8 +1160,10 @@ class _SQP:
         ``"eigen"`` and BFGS. Order of attempts for ``"shift"``: H itself; the augmented
         matrix ``H + rho M`` for increasing rho (see :meth:`_augment_matrix`); then
         ``H + rho_0 M + delta I`` (``rho_0 = 0`` without augmentation) with delta grown
-        IPOPT-style from the last successful value until a sparse LDL^T (symmetric-mode
-        SuperLU with diagonal pivots) has only positive pivots. ``extra_delta``
+        IPOPT-style from the last successful value until :meth:`is_pd` holds. Every
+        candidate is a vector of upper-triangle values on the fixed P layout
+        (:class:`_HessianLayout`), so trying one costs a vector sum and a banded
+        Cholesky factorisation, no sparse matrix arithmetic. ``extra_delta``
         (retries) is a temporary lower bound on delta and is not remembered. Sets
         ``self.aug`` (the augmentation entering the QP linear term) or None.
         """
@@ -1048,44 +1177,46 @@ class _SQP:
         self.counts["hess_evals"] += 1
         if not _finite(data):
             raise _Failure(Status.NON_FINITE, "non-finite Lagrangian Hessian")
-        U = CompiledNLP.with_data(self.c.hess_pattern, data)
-        Hs = sp.csc_matrix(U + sp.triu(U, k=1, format="csc").T)
-        self.h_scale = max(1.0, float(np.max(np.abs(Hs.diagonal()), initial=0.0)))
         if o.convexify == "eigen":
+            U = CompiledNLP.with_data(self.c.hess_pattern, data)
+            Hs = sp.csc_matrix(U + sp.triu(U, k=1, format="csc").T)
+            self.h_scale = max(1.0, float(np.max(np.abs(Hs.diagonal()), initial=0.0)))
             w, V = np.linalg.eigh(Hs.toarray())
             floor = o.eigen_floor * max(1.0, float(np.max(np.abs(w))))
             wc = np.maximum(w, floor) + extra_delta
             Hc = (V * wc) @ V.T
             Hc = 0.5 * (Hc + Hc.T)
             return Hc[self.h_r, self.h_c].copy(), float(max(0.0, floor - w.min())), Hc
-        eye = sp.identity(n, format="csc")
-        if extra_delta <= 0.0 and self.is_pd(Hs):
-            return self._layout(data, 0.0), 0.0, Hs
-        base, vals = Hs, self._layout(data, 0.0)
+        # every matrix below is a vector of upper-triangle values in the QP's P layout
+        # (the union pattern of H and the augmentation); _SymLayout makes the full
+        # matrix where one is needed
+        vals = self._layout(data, 0.0)
+        dg = self.h_diag
+        self.h_scale = max(1.0, float(np.max(np.abs(vals[dg]), initial=0.0)))
+        if extra_delta <= 0.0 and self.is_pd(vals):
+            return vals, 0.0, self.sym.full(vals)
         if self.augment:
-            aug = self._augment_matrix(pt, Hs, yi, z)
+            aug = self._augment_matrix(pt, vals, yi, z)
             if aug is not None:
-                M, rho0, info = aug
-                mvals = np.asarray(M[self.h_r, self.h_c]).ravel()
+                mvals, rho0, info = aug
                 rho_max = rho0 * o.augment_rho_max
                 rho = rho0 if self.rho_aug <= 0 else max(rho0 * 1e-2, self.rho_aug / 10.0)
                 rho = min(rho, rho_max)
                 while extra_delta <= 0.0:
-                    Ha = sp.csc_matrix(Hs + rho * M)
-                    if self.is_pd(Ha):
+                    av = vals + rho * mvals
+                    if self.is_pd(av):
                         self.rho_aug = rho
                         self.aug = dict(info, rho=rho)
-                        return vals + rho * mvals, 0.0, Ha
+                        return av, 0.0, self.sym.full(av)
                     if rho >= rho_max:
                         break
                     rho = min(10.0 * rho, rho_max)
                 if extra_delta <= 0.0 and self.exact_candidate(pt):
-                    self._exact_test(pt, Hs, rho_max, rho0 * o.augment_rho_exact, data)
+                    self._exact_test(pt, vals, rho_max, rho0 * o.augment_rho_exact)
                 # the reduced Hessian is indefinite or needs more than rho_max (or extra
                 # regularisation is asked for): delta on top of the largest augmentation,
                 # so that delta only has to cover the negative curvature left in the null
                 # space of J-hat
-                base = sp.csc_matrix(Hs + rho_max * M)
                 vals = vals + rho_max * mvals
                 self.aug = dict(info, rho=rho_max)
         # delta shift: IPOPT-like inertia correction on the full matrix
@@ -1095,7 +1226,11 @@ class _SQP:
             delta = max(o.delta_min, self.delta_last / 3.0)
         delta = max(delta, extra_delta)
         first = self.delta_last == 0.0
-        while not self.is_pd(sp.csc_matrix(base + delta * eye)):
+        while True:
+            dv = vals.copy()
+            dv[dg] += delta
+            if self.is_pd(dv):
+                break
             delta *= 100.0 if first else 8.0
             if delta > o.delta_max:
                 raise _Failure(
@@ -1103,9 +1238,7 @@ class _SQP:
                 )
         if extra_delta <= 0.0:
             self.delta_last = delta
-        vals = vals.copy()
-        vals[self.h_diag] += delta
-        return vals, delta, sp.csc_matrix(base + delta * eye)
+        return dv, delta, self.sym.full(dv)
 
     def exact_candidate(self, pt: _Point) -> bool:
         """Whether an exact step (:meth:`exact_qp`) may be tried at ``pt``: the warm
@@ -1130,9 +1263,7 @@ class _SQP:
             and float(np.max(-pt.ci, initial=0.0)) <= _WARM_VIOLATION
         )
 
-    def _exact_test(
-        self, pt: _Point, Hs: Any, rho_from: float, rho_to: float, data: np.ndarray
-    ) -> None:
+    def _exact_test(self, pt: _Point, vals: np.ndarray, rho_from: float, rho_to: float) -> None:
         r"""Finsler's test beyond ``augment_rho_max``: sets ``self.exact`` when
         :math:`H + \rho M` is positive definite for some :math:`\rho \le` ``rho_to``
         (tenfold steps from ``rho_from``), i.e. the reduced Hessian on the null space
@@ -1158,14 +1289,14 @@ class _SQP:
         yb = y[me + mi :]
         lo_b = self.bidx[yb < 0.0]
         up_b = self.bidx[yb > 0.0]
-        M, info = self._jhat_matrix(pt, act_i, lo_b, up_b)
-        dt = self.exact_delta * self.h_scale
-        H = sp.csc_matrix(Hs + dt * sp.identity(self.n, format="csc"))
+        mvals, info = self._jhat_matrix(pt, act_i, lo_b, up_b)
+        hv = vals.copy()
+        hv[self.h_diag] += self.exact_delta * self.h_scale
         rho = rho_from
         while rho < rho_to:
             rho = min(10.0 * rho, rho_to)
-            if self.is_pd(sp.csc_matrix(H + rho * M)):
-                self.exact = dict(info, vals=self._layout(data, dt), H=H)
+            if self.is_pd(hv + rho * mvals):
+                self.exact = dict(info, vals=hv, H=self.sym.full(hv))
                 return
         self._exact_failed()
 
@@ -1174,8 +1305,8 @@ class _SQP:
         self.exact_wait = min(2 ** (self.exact_fails - 1), 8)
 
     def _augment_matrix(
-        self, pt: _Point, Hs: Any, yi: np.ndarray, z: np.ndarray
-    ) -> tuple[sp.csc_matrix, float, dict[str, Any]] | None:
+        self, pt: _Point, vals: np.ndarray, yi: np.ndarray, z: np.ndarray
+    ) -> tuple[np.ndarray, float, dict[str, Any]] | None:
         r"""Augmented-Lagrangian convexification data :math:`M = \hat J^\top W \hat J`.
 
         :math:`\hat J` stacks the equality rows and the rows predicted active (inequality
@@ -1204,36 +1335,39 @@ class _SQP:
             act_i = np.intersect1d(act_i, prev[0])
             lo_b = np.intersect1d(lo_b, prev[1])
             up_b = np.intersect1d(up_b, prev[2])
-        M, info = self._jhat_matrix(pt, act_i, lo_b, up_b)
-        if not float(np.max(M.diagonal(), initial=0.0)) > 0:
+        mvals, info = self._jhat_matrix(pt, act_i, lo_b, up_b)
+        dg = self.h_diag
+        if not float(np.max(mvals[dg], initial=0.0)) > 0:
             return None
-        rho0 = max(1.0, float(np.max(np.abs(Hs.diagonal()))))
-        return M, rho0, info
+        rho0 = max(1.0, float(np.max(np.abs(vals[dg]))))
+        return mvals, rho0, info
 
     def _jhat_matrix(
         self, pt: _Point, act_i: np.ndarray, lo_b: np.ndarray, up_b: np.ndarray
-    ) -> tuple[sp.csc_matrix, dict[str, Any]]:
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         r""":math:`M = \hat J^\top W \hat J` over the equality rows, the inequality rows
-        ``act_i`` and the bounds ``lo_b``, ``up_b``, and the row data (``info``)."""
-        bvec = np.zeros(self.n)
-        bvec[lo_b] = 1.0
-        bvec[up_b] = 1.0
-        M = sp.diags(bvec, format="csc")
+        ``act_i`` and the bounds ``lo_b``, ``up_b`` (upper-triangle values in the P
+        layout), and the row data (``info``)."""
+        assert self.gram_e is not None and self.gram_i is not None
         # rows are normalised (weights w = 1/||row||^2), so every constraint direction
         # gets the same curvature rho: M = sum_i w_i a_i a_i^T
-        w_e = self._row_weights(pt.Je)
-        w_i = self._row_weights(pt.Ji[act_i]) if act_i.size else np.zeros(0)
+        mv = np.zeros(self.h_r.size)
+        w_e = np.zeros(0)
         if self.me:
-            M = M + pt.Je.T @ sp.diags(w_e) @ pt.Je
+            w_e = self._row_weights(self.gram_e.row_norms2(pt.je))
+            mv += self.gram_e.values(pt.je, w_e)
+        w_i = np.zeros(0)
         if act_i.size:
-            Ja = pt.Ji[act_i]
-            M = M + Ja.T @ sp.diags(w_i) @ Ja
+            w_all = self._row_weights(self.gram_i.row_norms2(pt.ji))
+            w_i = w_all[act_i]
+            mv += self.gram_i.values(pt.ji, w_all, act_i)
+        mv[self.h_diag[lo_b]] += 1.0
+        mv[self.h_diag[up_b]] += 1.0
         info = {"act_i": act_i, "lo_b": lo_b, "up_b": up_b, "w_e": w_e, "w_i": w_i}
-        return sp.csc_matrix(M), info
+        return mv, info
 
     @staticmethod
-    def _row_weights(J: sp.csc_matrix) -> np.ndarray:
-        nrm2 = np.asarray(J.multiply(J).sum(axis=1)).ravel()
+    def _row_weights(nrm2: np.ndarray) -> np.ndarray:
         return np.where(nrm2 > 0, 1.0 / np.maximum(nrm2, 1e-300), 0.0)
 
     def _layout(self, data: np.ndarray, delta: float) -> np.ndarray:
@@ -1258,19 +1392,16 @@ class _SQP:
         r[up_b] -= self.ub[up_b] - x[up_b]
         return a["rho"] * r
 
-    def is_pd(self, M: Any) -> bool:
-        """Positive definiteness of a matrix of the Hessian's (union) pattern: the
-        banded Cholesky test (:class:`_BandedPD`) where the band is narrow, else (or
-        for an entry outside the band) :meth:`_is_pd`."""
+    def is_pd(self, vals: np.ndarray) -> bool:
+        """Positive definiteness of the symmetric matrix with upper-triangle values
+        ``vals`` (P layout): the banded Cholesky test (:class:`_BandedPD`) where the
+        band is narrow, else :meth:`_is_pd`."""
+        if not np.all(np.isfinite(vals)):
+            return False
         b = self.banded_pd
         if b is not None and b.usable:
-            Ms = sp.csc_matrix(M)
-            if not np.all(np.isfinite(Ms.data)):
-                return False
-            ans = b(Ms)
-            if ans is not None:
-                return ans
-        return self._is_pd(M)
+            return b(vals)
+        return self._is_pd(self.sym.full(vals))
 
     @staticmethod
     def _is_pd(M: Any) -> bool:
@@ -1907,12 +2038,27 @@ class _SQP:
             lo_b = np.flatnonzero(like.z > 0.0)
             up_b = np.flatnonzero(like.z < 0.0)
         up_b = np.setdiff1d(up_b, lo_b)
-        eye = sp.identity(n, format="csc")
-        A = sp.hstack([pt.Je.T, pt.Ji[act].T, eye[:, lo_b], -eye[:, up_b]], format="csr")
-        if A.shape[1] == 0:
+        # A = [J_E^T, J_I[act]^T, I[:, lo_b], -I[:, up_b]] from triplets
+        k = me + act.size + lo_b.size + up_b.size
+        if k == 0:
             return ye, yi, z
+        (er, ec), (ir, ic) = self.je_rc, self.ji_rc
+        col_of = np.full(mi, -1, dtype=np.int64)
+        col_of[act] = me + np.arange(act.size)
+        keep = col_of[ir] >= 0
+        o = me + act.size
+        A = sp.csc_matrix(
+            (
+                np.concatenate([pt.je, pt.ji[keep], np.ones(lo_b.size), -np.ones(up_b.size)]),
+                (
+                    np.concatenate([ec, ic[keep], lo_b, up_b]),
+                    np.concatenate([er, col_of[ir[keep]], o + np.arange(lo_b.size + up_b.size)]),
+                ),
+            ),
+            shape=(n, k),
+        )
         nonneg = np.concatenate([np.zeros(me, bool), np.ones(A.shape[1] - me, bool)])
-        w = _sign_constrained_lstsq(sp.csc_matrix(A), pt.g, nonneg, atol=0.1 * self.o.tol)
+        w = _sign_constrained_lstsq(A, pt.g, nonneg, atol=0.1 * self.o.tol)
         if w is None:
             return None
         if not _finite(w) or float(np.max(np.abs(w), initial=0.0)) > cap:
