@@ -659,6 +659,38 @@ def test_active_set_refinement_gives_up_early_on_a_churning_working_set(monkeypa
     assert n_churn < 15
 
 
+def test_active_set_refinement_gives_up_when_a_working_set_comes_back(monkeypatch):
+    """A start whose working sets cycle (W1, W2, W1, ...) is abandoned the moment a
+    set repeats: 2 factorisations, where the churn rule alone took 6 (a small random
+    QP found by search, 2026-12-24)."""
+    import scipy.sparse.linalg as spla
+
+    from lpjax.solvers import sqp as sqp_mod
+
+    rng = np.random.default_rng(652)
+    n, m = 4, 8
+    G = rng.standard_normal((n, n))
+    P = sp.csc_matrix(G @ G.T + 0.05 * np.eye(n))
+    A = sp.csc_matrix(rng.standard_normal((m, n)))
+    lo, hi = -rng.random(m), rng.random(m)
+    q = 3.0 * rng.standard_normal(n)
+    y0 = 3.0 * rng.standard_normal(m)
+    sets = []
+    real_splu, real_refine = spla.splu, sqp_mod._active_set_refine
+    monkeypatch.setattr(spla, "splu", lambda K, *a, **k: sets.append(K.shape) or real_splu(K))
+    assert real_refine(P, q, A, lo, hi, np.zeros(n), y0) is None
+    assert len(sets) == 2
+    # the QP itself is fine: from OSQP's solution the refinement verifies
+    import osqp
+
+    s = osqp.OSQP()
+    s.setup(sp.triu(P, format="csc"), q, A, lo, hi, verbose=False, eps_abs=1e-9, eps_rel=1e-9)
+    r = s.solve(raise_error=False)
+    ok = real_refine(P, q, A, lo, hi, r.x, r.y)
+    assert ok is not None
+    np.testing.assert_allclose(ok[0], r.x, atol=1e-6)
+
+
 def test_creeping_under_a_shifted_hessian_ends_in_stalled(monkeypatch):
     # Every Hessian reported as shifted and every step a crawl (1e-9 of the QP step):
     # the KKT error cannot halve and f hardly changes, the signature of the creep

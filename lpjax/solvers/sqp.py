@@ -455,7 +455,7 @@ def _active_set_refine(
     ``{i: y_i + (a_i^T x - l_i) < 0}`` (lower) and ``{i: y_i + (a_i^T x - u_i) > 0}``
     (upper), equality rows always; each step solves the equality-constrained KKT system
     :math:`[P, A_W^\top; A_W, -\epsilon I]` (sparse LU, tiny dual regularisation for
-    dependent rows, five steps of iterative refinement) until the working set repeats.
+    dependent rows, up to five steps of iterative refinement) until the working set repeats.
     The result is returned only if it verifies (stationarity, feasibility and
     complementarity to ~1e-9 relative); otherwise None. The iteration is abandoned
     (None) as soon as the working set changes in more than ``max(32, 2 x)`` rows, or in
@@ -463,7 +463,11 @@ def _active_set_refine(
     outside its region of convergence the full Newton steps make it churn (hundreds of
     rows changing every step, never settling; 6 of 25 refinements sampled on
     paper-bendable, 2026-12-14), whereas a converging run changes fewer rows every
-    step. Such a start cost 15 factorisations (~150 ms there) before, now 2-4.
+    step. Such a start cost 15 factorisations (~150 ms there) before, now 2-4. It is
+    abandoned too when a working set comes back (a cycle, e.g. the changes 5, 5, 2,
+    5, 5, 2, ... seen on paper-bendable until the iteration limit, 2026-12-24). The
+    refinement stops early once the residual is at rounding level
+    (1e-14 relative).
     """
     import scipy.sparse.linalg as spla
 
@@ -477,10 +481,11 @@ def _active_set_refine(
     # dual regularisation small against the Schur complement A P^-1 A^T ~ 1/|P|
     reg = 1e-10 / (1.0 + float(np.max(np.abs(P.diagonal()), initial=0.0)))
     W_prev: np.ndarray | None = None
+    seen: set[bytes] = set()  # working sets met so far
     changed_prev = m  # rows whose working-set membership changed in the last step
     # KKT assembly from triplets (sp.bmat per working set cost ~2 ms a call)
     Pc = sp.coo_matrix(P)
-    Ar = sp.csr_matrix(A)
+    Ac = sp.coo_matrix(A)
     for _ in range(max_iter):
         ax = A @ x
         lo = eq | (fl & (y + (ax - l) < 0))
@@ -493,17 +498,23 @@ def _active_set_refine(
             if changed > max(32, 2 * changed_prev) or changed_prev <= changed > 64:
                 return None  # churning: not converging from this start
             changed_prev = changed
+        key = np.packbits(W).tobytes()
+        if key in seen:
+            return None  # a cycle of working sets: it cannot settle
+        seen.add(key)
         W_prev = W
-        AW = Ar[np.flatnonzero(W)].tocoo()
-        k = AW.shape[0]
+        sel = W[Ac.row]  # the working set's rows of A, renumbered 0..k-1
+        aw_row = (np.cumsum(W) - 1)[Ac.row[sel]]
+        aw_col, aw_data = Ac.col[sel], Ac.data[sel]
+        k = int(np.count_nonzero(W))
         b = np.where(lo, l, u)[W]
         diag = n + np.arange(k)
         Kr = sp.csc_matrix(
             (
-                np.concatenate([Pc.data, AW.data, AW.data, np.full(k, -reg)]),
+                np.concatenate([Pc.data, aw_data, aw_data, np.full(k, -reg)]),
                 (
-                    np.concatenate([Pc.row, AW.col, n + AW.row, diag]),
-                    np.concatenate([Pc.col, n + AW.row, AW.col, diag]),
+                    np.concatenate([Pc.row, aw_col, n + aw_row, diag]),
+                    np.concatenate([Pc.col, n + aw_row, aw_col, diag]),
                 ),
             ),
             shape=(n + k, n + k),
@@ -512,10 +523,13 @@ def _active_set_refine(
         try:
             lu = spla.splu(Kr)
             s = lu.solve(rhs)
+            tol_r = 1e-14 * (1.0 + float(np.max(np.abs(rhs), initial=0.0)))
             for _ in range(5):
                 # residual of the unregularised system: K0 = Kr + reg on the multipliers
                 res = rhs - Kr @ s
                 res[n:] -= reg * s[n:]
+                if float(np.max(np.abs(res), initial=0.0)) <= tol_r:
+                    break
                 s = s + lu.solve(res)
         except Exception:
             return None
