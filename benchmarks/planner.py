@@ -5,6 +5,7 @@ Usage::
     python benchmarks/planner.py                       # everything (long: ~1 h on 2 cores)
     python benchmarks/planner.py --quick               # 1 repeat, 4 seeds, N = 40, 80
     python benchmarks/planner.py --only solve --scenarios paper-rigid
+    python benchmarks/planner.py --only solve --no-plan   # the SQP / IPOPT ratio alone
 
 Every line is one JSON object with ``name``, the parameters, the measured values and
 their ``unit``. What is measured (all on this machine, in this run):
@@ -70,7 +71,7 @@ def ladder(pl: Planner, x0: np.ndarray, solver: str) -> dict[str, Any]:
     return {"seconds": secs, "iterations": its, "status": status, "objective": f, "x": x}
 
 
-def bench_solve(name: str, repeats: int) -> None:
+def bench_solve(name: str, repeats: int, full_plan: bool = True) -> None:
     sc = load_scenario(name)
     pl = Planner(sc)
     t0 = time.perf_counter()
@@ -119,6 +120,8 @@ def bench_solve(name: str, repeats: int) -> None:
         ),
         unit="ratio",
     )
+    if not full_plan:
+        return
     r = plan(sc, verbose=False)
     emit(
         name="planner.plan",
@@ -232,6 +235,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--sizes", default="40,80,160,320")
     ap.add_argument("--quick", action="store_true", help="1 repeat, 4 seeds, N = 40, 80")
+    ap.add_argument(
+        "--no-plan",
+        action="store_true",
+        help="solve: skip the closing full lpjax.plan per scenario (the ratio alone)",
+    )
     a = ap.parse_args(argv)
     if a.quick:
         a.repeats, a.seeds, a.sizes = 1, 4, "40,80"
@@ -239,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     names = [s for s in a.scenarios.split(",") if s]
     if "solve" in what:
         for name in names:
-            bench_solve(name, a.repeats)
+            bench_solve(name, a.repeats, full_plan=not a.no_plan)
     if "robustness" in what:
         for name in names:
             bench_robustness(name, a.seeds)
