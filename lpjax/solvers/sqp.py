@@ -387,6 +387,13 @@ class SQPOptions:
 # ----------------------------------------------------------------------------------------
 
 
+def _csc_coords(pat: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
+    """(row, column) of every stored entry of a CSC matrix, in storage order."""
+    return pat.indices.astype(np.int64), np.repeat(
+        np.arange(pat.shape[1], dtype=np.int64), np.diff(pat.indptr)
+    )
+
+
 def _assemble(shape: tuple[int, int], blocks: list[tuple[np.ndarray, np.ndarray]]) -> Any:
     """CSC structure from coordinate blocks; returns (indices, indptr, perm).
 
@@ -636,15 +643,10 @@ class _SymLayout:
     def __init__(self, n: int, rows: np.ndarray, cols: np.ndarray) -> None:
         if np.any(rows > cols):
             raise AssertionError("_SymLayout takes upper-triangle coordinates")
-        ids = np.arange(1, rows.size + 1, dtype=np.float64)
-        U = sp.csc_matrix(sp.coo_matrix((ids, (rows, cols)), shape=(n, n)))
-        if U.nnz != rows.size:
-            raise AssertionError("duplicate coordinates in _SymLayout")
-        F = sp.csc_matrix(U + sp.triu(U, k=1, format="csc").T)
-        F.sort_indices()
+        off = np.flatnonzero(rows < cols)  # mirrored into the lower triangle
         self.n = n
-        self.indices, self.indptr = F.indices, F.indptr
-        self.map = F.data.astype(np.int64) - 1
+        self.indices, self.indptr, perm = _assemble((n, n), [(rows, cols), (cols[off], rows[off])])
+        self.map = np.concatenate([np.arange(rows.size), off])[perm]
 
     def full(self, vals: np.ndarray) -> sp.csc_matrix:
         """The full symmetric matrix with upper-triangle values ``vals``."""
@@ -745,8 +747,7 @@ class _Gram:
 
     def __init__(self, pattern: sp.csc_matrix, keys: np.ndarray, n: int) -> None:
         m = pattern.shape[0]
-        rows = pattern.indices.astype(np.int64)
-        cols = np.repeat(np.arange(pattern.shape[1], dtype=np.int64), np.diff(pattern.indptr))
+        rows, cols = _csc_coords(pattern)
         self.m, self.rows = m, rows
         order = np.argsort(rows, kind="stable")  # by row, columns ascending within a row
         ptr = np.zeros(m + 1, dtype=np.int64)
@@ -808,14 +809,11 @@ class _HessianLayout:
         self.augment = augment
         pat = sp.csc_matrix(pat)
         pat.sort_indices()
-        self.h_r = pat.indices.astype(np.int64)
-        self.h_c = np.repeat(np.arange(n, dtype=np.int64), np.diff(pat.indptr))
+        self.h_r, self.h_c = _csc_coords(pat)
         self.sym = _SymLayout(n, self.h_r, self.h_c)
         self.banded_pd = _BandedPD(n, self.h_r, self.h_c)
         keys = self.h_c * n + self.h_r
-        hp = cnlp.hess_pattern
-        hp_r = hp.indices.astype(np.int64)
-        hp_c = np.repeat(np.arange(n, dtype=np.int64), np.diff(hp.indptr))
+        hp_r, hp_c = _csc_coords(cnlp.hess_pattern)
         self.h_map = np.searchsorted(keys, hp_c * n + hp_r)
         self.gram_e = self.gram_i = None
         if augment:
@@ -1074,8 +1072,8 @@ class _SQP:
             self.gram_e, self.gram_i = lay.gram_e, lay.gram_i
         self.h_diag = np.flatnonzero(self.h_r == self.h_c)
         self.h_diag = self.h_diag[np.argsort(self.h_r[self.h_diag])]
-        er, ec = self._coords(cnlp.jac_eq_pattern)
-        ir, ic = self._coords(cnlp.jac_in_pattern)
+        er, ec = _csc_coords(cnlp.jac_eq_pattern)
+        ir, ic = _csc_coords(cnlp.jac_in_pattern)
         self.je_rc, self.ji_rc = (er, ec), (ir, ic)
         self.je_pat, self.ji_pat = cnlp.jac_eq_pattern, cnlp.jac_in_pattern
         settings = dict(opts.osqp_settings)
@@ -1131,12 +1129,6 @@ class _SQP:
         }
 
     # ------------------------------------------------------------------ helpers
-    @staticmethod
-    def _coords(pat: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
-        return pat.indices.astype(np.int64), np.repeat(
-            np.arange(pat.shape[1], dtype=np.int64), np.diff(pat.indptr)
-        )
-
     def elapsed(self) -> float:
         return time.perf_counter() - self.t0
 
