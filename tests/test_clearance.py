@@ -819,3 +819,79 @@ def test_compacted_newton_gives_each_pair_its_own_iterates():
         for field in ("value", "point", "multiplier", "iterations"):
             got = np.asarray(getattr(batch, field))[i]
             assert got.tobytes() == np.asarray(getattr(alone, field)).tobytes(), (i, field)
+
+
+def test_bent_starts_stop_when_converged_with_the_iterates_of_a_full_count():
+    """The starts of bent pairs are swept in gathered groups (``_newton_lanes``): with
+    more unfinished starts than one group holds (several groups, the last with empty
+    slots), every start gets the iterates and count it gets when its own group of
+    ``BENT_SLOTS`` starts is iterated without gathering, and a pair gets bit for bit
+    the results it gets alone; the starts that converge stop early, with the point
+    that the full fixed count of Newton steps reaches (to rounding: the step after
+    TOL), and the others stop at the count."""
+    C = importlib.import_module("lpjax.collision.clearance")
+    S = importlib.import_module("lpjax.collision._solver")
+    (robot, obstacle, pose_o, pos, quat), th, a, b = _regular_frames(12, seed=4)
+    n = a.shape[0]
+    s_r = jnp.broadcast_to(jnp.array([2.0, 1.0, 1.0]), (n, 3))
+    s_o = jnp.broadcast_to(jnp.asarray(OBSTACLE_HL), (n, 3))
+    p_r = jnp.full((n,), 200.0)
+    p_o = jnp.full((n,), 200.0)
+    kappa = jnp.asarray(np.linspace(-0.6, 0.6, n))
+    args = (a, b, s_r, p_r, kappa, s_o, p_o)
+    x0s, consts = jax.jit(jax.vmap(lambda *z: S._bent_seeds(*z, pieces=8, starts=10)))(*args)
+    k = x0s.shape[1]
+    lanes, slots = n * k, S.BENT_SLOTS
+    assert lanes > 2 * slots and lanes % slots != 0
+    per = jax.tree.map(lambda z: jnp.repeat(z, k, axis=0), args + (consts,))
+    x0 = x0s.reshape(lanes, 8)
+    iters = C.DEFAULT_ITERATIONS["bent"]
+    xs, cnt, rn = jax.jit(lambda x, s: S._newton_lanes(x, s, iters, slots))(x0, per)
+
+    body = jax.vmap(lambda x, n, rn, pol, s: S._until_converged_bent(x, n, rn, pol, s, iters))
+    pad = -lanes % slots
+
+    def padded(z):
+        return jnp.concatenate([z, jnp.repeat(z[-1:], pad, axis=0)]).reshape(
+            (-1, slots) + z.shape[1:]
+        )
+
+    def own_group(g):  # one group of consecutive starts, iterated as it is
+        x, s = g
+        z = jnp.zeros((slots,), bool)
+        st = (x, jnp.zeros((slots,), jnp.int32), jnp.full((slots,), jnp.inf), z, ~z)
+        return jax.lax.while_loop(lambda st: jnp.any(st[4]), lambda st: body(*st[:4], s), st)
+
+    xr, nr, rnr, _, _ = jax.jit(lambda g: jax.lax.map(own_group, g))(
+        (padded(x0), jax.tree.map(padded, per))
+    )
+    np.testing.assert_array_equal(np.asarray(cnt), np.asarray(nr).reshape(-1)[:lanes])
+    assert np.asarray(xs).tobytes() == np.asarray(xr).reshape(-1, 8)[:lanes].tobytes()
+    assert np.asarray(rn).tobytes() == np.asarray(rnr).reshape(-1)[:lanes].tobytes()
+
+    bent = lpjax.BentCuboid((2.0, 1.0, 1.0), 0.35, 200.0)
+    batch = clearance(bent, lpjax.Pose(pos, quat), obstacle, pose_o)
+    for i in range(0, n, 5):
+        alone = clearance(bent, lpjax.Pose(pos[i], quat[i]), obstacle, pose_o)
+        for field in ("value", "point", "multiplier", "iterations"):
+            got = np.asarray(getattr(batch, field))[i]
+            assert got.tobytes() == np.asarray(getattr(alone, field)).tobytes(), (i, field)
+
+    def fixed(x, s):  # every start the full count, as a loop over it would
+        def step(_, x):
+            dx, _, _ = S._step(x, *s)
+            x_new, finite = S._damped_update(list(x), list(dx))
+            return jnp.where(finite, jnp.stack(x_new), x)
+
+        x = jax.lax.fori_loop(0, iters, step, x)
+        return x, S._step(x, *s)[1]
+
+    xf, rf = jax.jit(jax.vmap(fixed))(x0, per)
+    cnt, rn = np.asarray(cnt), np.asarray(rn)
+    done = rn <= S.TOL
+    assert np.sum(done & (cnt < iters // 2)) > lanes // 2  # most stop well before the count
+    assert np.any(cnt == iters) and np.all(cnt[~done] == iters)
+    both = done & (np.asarray(rf) <= S.TOL)
+    assert np.sum(both) > 0.7 * lanes
+    # the converged point is the full count's (chart coordinates, O(1))
+    np.testing.assert_allclose(np.asarray(xs)[both], np.asarray(xf)[both], rtol=0, atol=1e-12)

@@ -43,8 +43,8 @@ with ``n_u = sign(u) m_r / sigma_r`` the gradient of the unbent norm,
 ``n_o = sign(w~) m_o / sigma_o``, ``B`` the bend map (identity for a regular
 robot) and ``J_B = dB/du``. Eight equations, eight unknowns, every Jacobian
 entry bounded. Newton with the step clipped to 0.5 per chart coordinate; a
-regular pair stops when its residual is below TOL (:func:`solve_tile`), a bent
-pair's starts run the full count.
+regular pair, and each start of a bent pair, stops when its residual is below TOL
+(:func:`solve_tile`, :func:`solve_tile_bent`).
 
 **The seed.** For boxes (p = inf) the growth distance is a linear program whose
 dual is ``max_d (d.b - h_r(-A^T d)) / h_o(d)`` with L1 support functions; the
@@ -60,8 +60,8 @@ and the surface point below the obstacle centre are all solved, and the lowest
 surface value wins (the body is not convex: Remark 5).
 
 Everything is fixed-size, so the kernel vmaps and jits; the only data-dependent
-loops are the compacted groups of :func:`_newton_compact` (bounded by the
-iteration count).
+loops are the compacted groups of :func:`_newton_compact` and the sweeps of
+:func:`_newton_lanes` (bounded by the iteration count).
 """
 
 from __future__ import annotations
@@ -83,6 +83,12 @@ T_MIN = 1e-3  # floor of the seeds' contact level
 #: tile is compacted, and the slots of one compacted group.
 COMPACT_AFTER = 4
 COMPACT_SLOTS = 32
+#: Bent tiles (:func:`solve_tile_bent`, :func:`_newton_lanes`): the starts evaluated
+#: side by side in one gathered group. Groups much narrower than this pay XLA:CPU's
+#: fixed cost per operation of the bent step (32 slots were no faster than running
+#: every start the full count). Sweeps over every start without the gather (nearly
+#: every start takes 3 steps) were not faster and compiled the step twice (+4 s).
+BENT_SLOTS = 128
 
 
 # ----------------------------------------------------------------------------- the chart
@@ -444,25 +450,6 @@ def _damped_update(x, dx):
     return x_new, jnp.all(jnp.isfinite(jnp.stack(x_new)))
 
 
-def _newton(x, args, iters):
-    """``iters`` Newton steps of a bent robot's start (a Python int or a traced
-    integer: one program for every count)."""
-
-    def body(_, carry):
-        x, count = carry
-        dx, rnorm, _ = _step(x, *args, _opaque_one(count))
-        x_new, finite = _damped_update(list(x), list(dx))
-        x_new = jnp.where(finite, jnp.stack(x_new), x)
-        return x_new, count + (rnorm > TOL).astype(jnp.int32)
-
-    x, count = jax.lax.fori_loop(0, iters, body, (x, jnp.zeros((), jnp.int32)))
-    _, rnorm, v = _step(x, *args)
-    a0r, m0r = args[-1][0], args[-1][1]
-    sr_, ar, _, _, _ = curve(x[:3], args[3], a0r, m0r)
-    u = args[2] * sr_ * ar
-    return x, u, v, rnorm, count
-
-
 @jax.jit
 def _step_regular(x, a, b, s_r, p_r, s_o, p_o, consts, one):
     """The Newton step of a regular robot (:func:`_step` with the bend map the
@@ -643,7 +630,7 @@ def _seed_state(u, wt, t, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent, refin
     return jnp.concatenate([y_r, y_o, jnp.stack([t, lk])])
 
 
-def solve_pair(
+def _bent_seeds(
     a: Array,
     b: Array,
     s_r: Array,
@@ -652,8 +639,6 @@ def solve_pair(
     s_o: Array,
     p_o: Array,
     *,
-    bent: bool,
-    iters: int | Array,
     pieces: int,
     starts: int,
     grid: tuple[int, int, int] = (21, 5, 5),
@@ -661,15 +646,8 @@ def solve_pair(
     refined_starts: int = 3,
     refine_levels: int = 5,
 ):
-    """Closest point of one pair on the robot surface. Returns a dict of arrays.
-
-    ``value`` is N_o at the returned surface point (an achieved value, hence an
-    upper bound of the minimum); ``rnorm`` the final residual; ``kappa`` the
-    normal ratio; ``count`` the iterations with residual above TOL.
-    """
-    if not bent:
-        args = (a, b, s_r, p_r, kappa_r, s_o, p_o)
-        return jax.tree.map(lambda z: z[0], solve_tile(*(z[None] for z in args), iters=iters))
+    """The Newton starts of one bent pair (module docstring, The seed): ``(x0s, consts)``
+    with ``x0s`` (starts + grid_starts + 1 + refined_starts, 8)."""
     consts = curve_consts(p_r) + curve_consts(p_o)
     t_min = T_MIN
     # Cut the bent body into `pieces` straight boxes along the arc (local frame =
@@ -715,7 +693,7 @@ def solve_pair(
         u = u / jnp.maximum(K.lp_value(u, s_r, p_r), 1e-300)
         wt = lp_support(d, s_o, p_o)
         t0 = jnp.maximum(phik, t_min)
-        return _seed_state(u, wt, t0, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent)
+        return _seed_state(u, wt, t0, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, True)
 
     x0s = jax.vmap(make_seed)(pi, di, top)
 
@@ -738,7 +716,7 @@ def solve_pair(
     def surface_seed(u, w):  # u on the unbent surface, w its obstacle-frame image
         t0 = jnp.maximum(K.lp_value(w, s_o, p_o), t_min)
         return _seed_state(
-            u, w / t0, t0, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, bent, refine=False
+            u, w / t0, t0, a, b, s_r, p_r, kappa_r, s_o, p_o, consts, True, refine=False
         )
 
     # And the surface point radially below the obstacle centre (unbent
@@ -767,15 +745,109 @@ def solve_pair(
         ]
     )
 
-    args = (a, b, s_r, p_r, kappa_r, s_o, p_o, consts)
-    # Every start runs the full count; the lowest surface value wins, converged
-    # or not (a non-converged start still gives an achieved value).
-    xs, us, _, rns, cnts = jax.vmap(lambda x0: _newton(x0, args, iters))(x0s)
-    vals = jax.vmap(lambda q: _surface_value(q, a, b, s_r, kappa_r, s_o, p_r, p_o, bent)[0])(us)
+    return x0s, consts
+
+
+def _bent_pick(xs, rns, cnts, a, b, s_r, p_r, kappa_r, s_o, p_o, consts):
+    """The result of one bent pair from its starts' final iterates ``xs`` (S, 8),
+    residuals and counts: the lowest surface value wins, converged or not (a
+    non-converged start still gives an achieved value)."""
+    sr_, ar, _, _, _ = curve(xs[:, :3], p_r, consts[0], consts[1])
+    us = s_r[None, :] * sr_ * ar
+    vals = jax.vmap(lambda q: _surface_value(q, a, b, s_r, kappa_r, s_o, p_r, p_o, True)[0])(us)
     oks = (rns < 1e-8) & jnp.all(jnp.isfinite(xs), axis=-1)
     vals = jnp.where(jnp.isfinite(vals), vals, jnp.inf)
     j = jnp.argmin(jnp.where(oks, vals, vals + 1e-9))
-    return _result(xs[j], us[j], rns[j], cnts[j], a, b, s_r, kappa_r, s_o, p_r, p_o, bent)
+    return _result(xs[j], us[j], rns[j], cnts[j], a, b, s_r, kappa_r, s_o, p_r, p_o, True)
+
+
+def _until_converged_bent(x, n, rn, pol, args, iters):
+    """:func:`_until_converged` for one start of a bent pair: ``x`` the (8,) unknowns,
+    ``args`` those of :func:`_step`, ``pol`` whether the start is finished.
+
+    The step is applied while the residual at x exceeds TOL and fewer than ``iters``
+    steps were taken (``n`` counts them); a start that reaches TOL takes one more,
+    uncounted step and is finished (Newton converges quadratically: the point is then
+    exact to rounding, as finite differences of it need, where one that stopped at
+    TOL would be exact to about TOL). ``rn`` is the residual last evaluated (at most
+    TOL once converged). A start whose step is not finite would repeat it (same x,
+    same step) until ``iters``: it is finished at once with that count. Returns the
+    state and whether the start goes on.
+    """
+    dx, rnorm, _ = _step(x, *args, _opaque_one(n))
+    run = ~pol
+    go = run & (rnorm > TOL) & (n < iters)
+    polish = run & (rnorm <= TOL)
+    x_new, finite = _damped_update(list(x), list(dx))
+    keep = (go | polish) & finite
+    x_new = jnp.where(keep, jnp.stack(x_new), x)
+    n_new = jnp.where(go & ~finite, iters, n + go.astype(jnp.int32))
+    rn = jnp.where(run, rnorm, rn)
+    more = go & finite
+    return x_new, n_new, rn, pol | ~more, more
+
+
+def _newton_lanes(x, args, iters, slots):
+    """Newton until converged (:func:`_until_converged_bent`) for ``x`` (L, 8) starts
+    with per-start ``args`` (leading axis L), at the cost of the starts still running.
+
+    Each sweep gathers the unfinished starts (in index order) into groups of
+    ``slots`` and evaluates only ceil(unfinished / slots) groups, so finished starts
+    cost nothing. Each start's
+    iterates depend on that start alone (same steps, same stopping rule as a loop over
+    it), so results do not depend on which starts share a tile. Returns (x,
+    iterations, final residual).
+    """
+    lanes = x.shape[0]
+    ngroups = -(-lanes // slots)
+    body = jax.vmap(lambda x, n, rn, pol, a: _until_converged_bent(x, n, rn, pol, a, iters))
+
+    def sweep(state):
+        x, n, rn, pol, active = state
+        idx = jnp.nonzero(active, size=ngroups * slots, fill_value=lanes)[0]
+
+        def group(g, st):
+            x, n, rn, pol, act = st
+            sel = jax.lax.dynamic_slice_in_dim(idx, g * slots, slots)
+            take = jnp.minimum(sel, lanes - 1)
+            # Empty slots (a copy of the last start) count as finished from the start.
+            pg0 = jnp.where(sel < lanes, pol[take], True)
+            ga = jax.tree.map(lambda z: z[take], args)
+            xg, ng, rng, pg, go = body(x[take], n[take], rn[take], pg0, ga)
+            x = x.at[sel].set(xg, mode="drop")
+            n = n.at[sel].set(ng, mode="drop")
+            rn = rn.at[sel].set(rng, mode="drop")
+            pol = pol.at[sel].set(pg, mode="drop")
+            act = act.at[sel].set(go, mode="drop")
+            return x, n, rn, pol, act
+
+        count = -(-jnp.sum(active.astype(jnp.int32)) // slots)
+        return jax.lax.fori_loop(0, count, group, (x, n, rn, pol, active))
+
+    state = (
+        x,
+        jnp.zeros((lanes,), jnp.int32),
+        jnp.full((lanes,), jnp.inf),
+        jnp.zeros((lanes,), bool),
+        jnp.ones((lanes,), bool),
+    )
+    x, n, rn, _, _ = jax.lax.while_loop(lambda st: jnp.any(st[4]), sweep, state)
+    return x, n, rn
+
+
+def solve_tile_bent(a, b, s_r, p_r, kappa_r, s_o, p_o, *, iters, pieces, starts):
+    """The closest points of a tile of bent pairs (every argument with one leading
+    axis): every pair's starts (:func:`_bent_seeds`) iterated together across the
+    tile (:func:`_newton_lanes`), then each pair's best (:func:`_bent_pick`).
+    Returns a dict of (tile, ...) arrays."""
+    args = (a, b, s_r, p_r, kappa_r, s_o, p_o)
+    x0s, consts = jax.vmap(lambda *z: _bent_seeds(*z, pieces=pieces, starts=starts))(*args)
+    tile, k = x0s.shape[:2]
+    full = args + (consts,)
+    per_start = jax.tree.map(lambda z: jnp.repeat(z, k, axis=0), full)
+    xs, cnt, rn = _newton_lanes(x0s.reshape(tile * k, 8), per_start, iters, BENT_SLOTS)
+    xs, cnt, rn = xs.reshape(tile, k, 8), cnt.reshape(tile, k), rn.reshape(tile, k)
+    return jax.vmap(_bent_pick)(xs, rn, cnt, *full)
 
 
 def _surface_value(u, a, b, s_r, kappa_r, s_o, p_r, p_o, bent):
@@ -804,9 +876,11 @@ def _seed_regular(a, b, s_r, p_r, kappa_r, s_o, p_o, consts):
 
 
 def solve_tile(a, b, s_r, p_r, kappa_r, s_o, p_o, *, iters):
-    """:func:`solve_pair` of regular robots for a tile of pairs (every argument with
-    one leading axis), the Newton iterations compacted across the tile
-    (:func:`_newton_compact`). Returns a dict of (tile, ...) arrays."""
+    """The closest points of a tile of regular pairs (every argument with one leading
+    axis), the Newton iterations compacted across the tile (:func:`_newton_compact`).
+    Returns a dict of (tile, ...) arrays: ``value`` is N_o at the returned surface
+    point (an achieved value, hence an upper bound of the minimum), ``rnorm`` the
+    final residual, ``count`` the iterations with residual above TOL."""
 
     def consts_of(pr, po):
         return curve_consts(pr) + curve_consts(po)

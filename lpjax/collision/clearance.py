@@ -33,12 +33,14 @@ input.
 
 Algorithm (see :mod:`lpjax.collision._solver`): seed from the exact box (p = inf)
 growth distance, found among 30 candidate contact normals; then Newton
-iterations (at most 10 regular, exactly 20 bent by default) on the 8-equation
+iterations (at most 10 regular, 20 bent by default) on the 8-equation
 contact system in a C^1 point/normal chart of both Lp surfaces; no
 p-continuation is needed (p = 2..1000). A regular pair stops as soon as its
 residual is below tolerance, and the iterations are compacted across each tile
 (the few pairs still running after 4 are gathered and finished in groups of 32),
-so a tile does not run as long as its slowest pair. A bent robot (not convex,
+so a tile does not run as long as its slowest pair; the starts of bent pairs stop
+likewise (each sweep gathers a tile's unfinished starts into groups of 128).
+A bent robot (not convex,
 Remark 5) is solved from several starts at once: the best ``starts`` (default
 10) of its ``pieces`` (default 8) straight boxes' box-dual candidates, the 8
 best points of a fixed surface grid and the surface point below the obstacle
@@ -144,8 +146,9 @@ DEFAULT_CHUNK_SIZE = 1024
 #: or ``chunk_size`` (module docstring, Batching). Live intermediates are bounded by
 #: the tile (about 1.5 kB per pair regular; a bent pair solves 22 starts). Regular
 #: tiles are wide enough for the compaction of their Newton iterations to pay
-#: (lpjax.collision._solver.solve_tile).
-TILE = {"regular": 256, "bent": 16}
+#: (lpjax.collision._solver.solve_tile); a bent tile's 64 x 22 starts are swept in
+#: groups of 128 (lpjax.collision._solver.solve_tile_bent).
+TILE = {"regular": 256, "bent": 64}
 DEFAULT_ITERATIONS = {"regular": 10, "bent": 20}
 # The evaluation trace as the current one (``jax.core.eval_context``, exported by jax
 # 0.10; without it an eager gradient compiles the eager program twice, same results).
@@ -167,8 +170,8 @@ class Clearance:
         converged: the Newton residual fell below tolerance (or the obstacle
             centre is inside the robot), (...) bool; False for non-finite input.
         iterations: Newton iterations until the residual fell below tolerance,
-            (...) int32 (a regular pair stops there; a bent pair's starts always
-            run the full count).
+            (...) int32, of the start that gave the result (each start stops
+            there).
     """
 
     value: Array  # (...)
@@ -278,23 +281,20 @@ def _lagrangian(v, lam, th, bent):
     return K.lp_value(K.mv(a, v) + b, hl_o, p_o) + lam * (f - 1.0)
 
 
-def _primal(th, bent, iters, pieces, starts):
-    hl_r, p_r, k_r, _, _, hl_o, p_o, _, _ = th
-    a, b = _frame(th)
-    sol = S.solve_pair(
-        a, b, hl_r, p_r, k_r, hl_o, p_o, bent=bent, iters=iters, pieces=pieces, starts=starts
-    )
-    return _outcome(th, a, b, sol, bent, iters)
-
-
-def _primal_tile(ths, iters):
-    """:func:`_primal` of regular robots for a tile of pairs (leading axis): one
-    :func:`lpjax.collision._solver.solve_tile` call, its Newton iterations compacted
-    across the tile."""
+def _primal_tile(ths, iters, bent, pieces, starts):
+    """The outcomes (:func:`_outcome`) of a tile of pairs (leading axis): one
+    :func:`lpjax.collision._solver.solve_tile` (regular) or
+    :func:`~lpjax.collision._solver.solve_tile_bent` call, their Newton iterations
+    compacted across the tile."""
     hl_r, p_r, k_r, _, _, hl_o, p_o, _, _ = ths
     a, b = jax.vmap(_frame)(ths)
-    sol = S.solve_tile(a, b, hl_r, p_r, k_r, hl_o, p_o, iters=iters)
-    return jax.vmap(lambda *z: _outcome(*z, False, iters))(ths, a, b, sol)
+    if bent:
+        sol = S.solve_tile_bent(
+            a, b, hl_r, p_r, k_r, hl_o, p_o, iters=iters, pieces=pieces, starts=starts
+        )
+    else:
+        sol = S.solve_tile(a, b, hl_r, p_r, k_r, hl_o, p_o, iters=iters)
+    return jax.vmap(lambda *z: _outcome(*z, bent, iters))(ths, a, b, sol)
 
 
 def _outcome(th, a, b, sol, bent, iters):
@@ -337,15 +337,10 @@ def _with_masks(out, masks):
     return out + tuple(m.astype(jnp.float64) for m in masks)
 
 
-def _pair(th, iters, bent, pieces, starts):
-    """One pair's 7 outputs (:func:`_with_masks`)."""
-    return _with_masks(*_primal(th, bent, iters, pieces, starts))
-
-
-def _tile_outputs(ths, iters):
-    """:func:`_pair` of regular robots for a tile of pairs (leading axis), the Newton
-    iterations compacted across the tile (:func:`_primal_tile`)."""
-    return _with_masks(*_primal_tile(ths, iters))
+def _tile_outputs(ths, iters, bent, pieces, starts):
+    """The 7 outputs (:func:`_with_masks`) of a tile of pairs (leading axis), the
+    Newton iterations compacted across the tile (:func:`_primal_tile`)."""
+    return _with_masks(*_primal_tile(ths, iters, bent, pieces, starts))
 
 
 def _tangents(th, dth, out, masks, bent):
@@ -400,13 +395,10 @@ def _tiled_pairs(leaves, *, bent, iters, pieces, starts, lanes, loop, min_tiles)
     m >= ``min_tiles``) reshaped to (m, tile, ...) tiles, ``vmap``-ed over the
     ``lanes`` leading blocks when there are several: the lane axis is what a batch
     sharded across devices is partitioned along, so each device runs its own loop.
-    ``vpair`` is the per-pair kernel vmapped over a tile."""
-    if bent:
-        vpair = jax.vmap(lambda th: _pair(th, iters, bent, pieces, starts))
-    else:
+    ``vpair`` is the kernel of one tile (:func:`_tile_outputs`)."""
 
-        def vpair(ths):
-            return _tile_outputs(ths, iters)
+    def vpair(ths):
+        return _tile_outputs(ths, iters, bent, pieces, starts)
 
     tile = TILE["bent" if bent else "regular"]
     n = leaves[0].shape[0]
@@ -476,7 +468,7 @@ def _clearance_eager(leaves, active, *, bent, iters, pieces, starts, lanes):
 def _clearance_tangents(leaves, dleaves, outs, *, bent, lanes):
     """Tangents of the 5 outputs of every pair of ``leaves`` (padded like the traced
     primal, :func:`_num_tiles`) along ``dleaves``, from the primal outputs and masks
-    ``outs`` (the 7 arrays of :func:`_pair`): :func:`_tangents`, one ``lax.map`` over
+    ``outs`` (the 7 arrays of :func:`_tile_outputs`): :func:`_tangents`, one ``lax.map`` over
     tiles per lane. No Newton iteration is in this program."""
     k, j = len(leaves), len(leaves) + len(dleaves)
 
@@ -495,7 +487,7 @@ def _clearance_tangents(leaves, dleaves, outs, *, bent, lanes):
 
 @functools.cache
 def _batch_fn(bent: bool, pieces: int, starts: int, lanes: int, chunk: int):
-    """``batch(flat, iters)``: the 7 outputs of :func:`_pair` (5 results and 2 case
+    """``batch(flat, iters)``: the 7 outputs of :func:`_tile_outputs` (5 results and 2 case
     masks) for every pair of the flattened leaves ``flat``, with the
     implicit-differentiation rule at the level of the whole batch.
 
