@@ -895,3 +895,25 @@ def test_bent_starts_stop_when_converged_with_the_iterates_of_a_full_count():
     assert np.sum(both) > 0.7 * lanes
     # the converged point is the full count's (chart coordinates, O(1))
     np.testing.assert_allclose(np.asarray(xs)[both], np.asarray(xf)[both], rtol=0, atol=1e-12)
+
+
+def test_top_k_by_argmax_passes_equals_lax_top_k():
+    """The bent seeding's selection (``_top_k``, argmax passes instead of XLA:CPU's
+    sorting TopK) gives lax.top_k's values and indices: ties to the lower index,
+    -inf entries last in index order (the box dual's excluded candidates), a row of
+    only -inf; vmapped and jitted, at the seeding's sizes (240 box-dual candidates,
+    10 kept; 470 grid points, 8 kept) and a small row with k = 1."""
+    S = importlib.import_module("lpjax.collision._solver")
+    rng = np.random.default_rng(0)
+    for n, k in ((240, 10), (470, 8), (12, 1)):
+        rows = rng.normal(size=(60, n))
+        rows[::3] = np.round(rows[::3], 1)  # many ties
+        rows[1::4][rng.random((len(rows[1::4]), n)) < 0.5] = -np.inf
+        rows[5] = -np.inf
+        rows = jnp.asarray(rows)
+        want_v, want_i = jax.vmap(lambda r, k=k: jax.lax.top_k(r, k))(rows)
+        got_v, got_i = jax.jit(jax.vmap(lambda r, k=k: S._top_k(r, k)))(rows)
+        np.testing.assert_array_equal(np.asarray(got_i), np.asarray(want_i))
+        np.testing.assert_array_equal(np.asarray(got_v), np.asarray(want_v))
+        ties = [np.unique(np.asarray(v)).size < k for v in want_v]
+        assert k == 1 or sum(ties) > 5

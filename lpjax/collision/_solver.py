@@ -233,6 +233,30 @@ def _surface_grid(counts: tuple[int, int, int]):
     return np.array(sorted(pts))
 
 
+def _top_k(x: Array, k: int) -> tuple[Array, Array]:
+    """``jax.lax.top_k(x, k)`` of a vector ``x`` (n,), by ``k`` passes of argmax: the
+    same values and indices, ties to the lower index, ``-inf`` entries after all finite
+    ones in index order, whatever the batch (vmap) around it.
+
+    XLA:CPU's TopK sorts: under vmap it took 68 us per row of 470 (k = 8) and 33 us
+    per row of 240 (k = 10), most of a bent pair's seeding; an argmax pass over such a
+    row takes about 1 us (single core, 2026-12-24).
+    """
+    n = x.shape[-1]
+    ids = jnp.arange(n)
+    taken = jnp.zeros((n,), bool)
+    vals, idx = [], []
+    for _ in range(k):
+        key = jnp.where(taken, -jnp.inf, x)
+        i = jnp.argmax(key)
+        # Every untaken entry is -inf: top_k goes on with them in index order.
+        i = jnp.where(key[i] == -jnp.inf, jnp.argmin(taken), i)
+        vals.append(x[i])
+        idx.append(i)
+        taken = taken | (ids == i)
+    return jnp.stack(vals), jnp.stack(idx).astype(jnp.int32)
+
+
 def _refine_on_face(score, q, spacing, levels):
     """Pattern search from a point ``q`` of the unit cube's surface (a point of
     :func:`_surface_grid`) for a lower ``score(q)``: at level l the 3 x 3 points
@@ -680,7 +704,7 @@ def _bent_seeds(
         origins, frames, ids == 0, ids == pieces - 1
     )  # (P, 30), (P, 30, 3)
     flat = phis.reshape(-1)
-    top, idx = jax.lax.top_k(flat, starts)
+    top, idx = _top_k(flat, starts)
     pi = idx // phis.shape[1]
     di = idx % phis.shape[1]
 
@@ -711,7 +735,7 @@ def _bent_seeds(
 
     qg = jnp.asarray(_surface_grid(grid))
     gu, gw = jax.vmap(image)(qg)
-    _, gi = jax.lax.top_k(-jax.vmap(box_norm)(gw), grid_starts)
+    _, gi = _top_k(-jax.vmap(box_norm)(gw), grid_starts)
 
     def surface_seed(u, w):  # u on the unbent surface, w its obstacle-frame image
         t0 = jnp.maximum(K.lp_value(w, s_o, p_o), t_min)
