@@ -848,7 +848,7 @@ def test_bent_starts_stop_when_converged_with_the_iterates_of_a_full_count():
     iters = C.DEFAULT_ITERATIONS["bent"]
     xs, cnt, rn = jax.jit(lambda x, s: S._newton_lanes(x, s, iters, slots))(x0, per)
 
-    body = jax.vmap(lambda x, n, rn, pol, s: S._until_converged_bent(x, n, rn, pol, s, iters))
+    body = jax.vmap(lambda x, n, rn, d, s: S._until_converged_bent(x, n, rn, d, s, iters))
     pad = -lanes % slots
 
     def padded(z):

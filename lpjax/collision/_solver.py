@@ -785,9 +785,9 @@ def _bent_pick(xs, rns, cnts, a, b, s_r, p_r, kappa_r, s_o, p_o, consts):
     return _result(xs[j], us[j], rns[j], cnts[j], a, b, s_r, kappa_r, s_o, p_r, p_o, True)
 
 
-def _until_converged_bent(x, n, rn, pol, args, iters):
+def _until_converged_bent(x, n, rn, done, args, iters):
     """:func:`_until_converged` for one start of a bent pair: ``x`` the (8,) unknowns,
-    ``args`` those of :func:`_step`, ``pol`` whether the start is finished.
+    ``args`` those of :func:`_step`, ``done`` whether the start is finished.
 
     The step is applied while the residual at x exceeds TOL and fewer than ``iters``
     steps were taken (``n`` counts them); a start that reaches TOL takes one more,
@@ -799,7 +799,7 @@ def _until_converged_bent(x, n, rn, pol, args, iters):
     state and whether the start goes on.
     """
     dx, rnorm, _ = _step(x, *args, _opaque_one(n))
-    run = ~pol
+    run = ~done
     go = run & (rnorm > TOL) & (n < iters)
     polish = run & (rnorm <= TOL)
     x_new, finite = _damped_update(list(x), list(dx))
@@ -808,7 +808,7 @@ def _until_converged_bent(x, n, rn, pol, args, iters):
     n_new = jnp.where(go & ~finite, iters, n + go.astype(jnp.int32))
     rn = jnp.where(run, rnorm, rn)
     more = go & finite
-    return x_new, n_new, rn, pol | ~more, more
+    return x_new, n_new, rn, done | ~more, more
 
 
 def _newton_lanes(x, args, iters, slots):
@@ -817,36 +817,36 @@ def _newton_lanes(x, args, iters, slots):
 
     Each sweep gathers the unfinished starts (in index order) into groups of
     ``slots`` and evaluates only ceil(unfinished / slots) groups, so finished starts
-    cost nothing. Each start's
-    iterates depend on that start alone (same steps, same stopping rule as a loop over
-    it), so results do not depend on which starts share a tile. Returns (x,
-    iterations, final residual).
+    cost nothing. Each start's iterates depend on that start alone (same steps, same
+    stopping rule as a loop over it; every group has the same width), so results do
+    not depend on which starts share a group. Returns (x, iterations, final
+    residual).
     """
     lanes = x.shape[0]
     ngroups = -(-lanes // slots)
-    body = jax.vmap(lambda x, n, rn, pol, a: _until_converged_bent(x, n, rn, pol, a, iters))
+    body = jax.vmap(lambda x, n, rn, d, a: _until_converged_bent(x, n, rn, d, a, iters))
 
     def sweep(state):
-        x, n, rn, pol, active = state
+        x, n, rn, done, active = state
         idx = jnp.nonzero(active, size=ngroups * slots, fill_value=lanes)[0]
 
         def group(g, st):
-            x, n, rn, pol, act = st
+            x, n, rn, done, act = st
             sel = jax.lax.dynamic_slice_in_dim(idx, g * slots, slots)
             take = jnp.minimum(sel, lanes - 1)
             # Empty slots (a copy of the last start) count as finished from the start.
-            pg0 = jnp.where(sel < lanes, pol[take], True)
+            dg0 = jnp.where(sel < lanes, done[take], True)
             ga = jax.tree.map(lambda z: z[take], args)
-            xg, ng, rng, pg, go = body(x[take], n[take], rn[take], pg0, ga)
+            xg, ng, rng, dg, go = body(x[take], n[take], rn[take], dg0, ga)
             x = x.at[sel].set(xg, mode="drop")
             n = n.at[sel].set(ng, mode="drop")
             rn = rn.at[sel].set(rng, mode="drop")
-            pol = pol.at[sel].set(pg, mode="drop")
+            done = done.at[sel].set(dg, mode="drop")
             act = act.at[sel].set(go, mode="drop")
-            return x, n, rn, pol, act
+            return x, n, rn, done, act
 
         count = -(-jnp.sum(active.astype(jnp.int32)) // slots)
-        return jax.lax.fori_loop(0, count, group, (x, n, rn, pol, active))
+        return jax.lax.fori_loop(0, count, group, (x, n, rn, done, active))
 
     state = (
         x,
