@@ -623,56 +623,50 @@ def _active_set_refine(
     if kkt is None:
         kkt = _WorkingSetKKT(P, A)
     sets, f0 = 0, kkt.factorisations
-
-    def report() -> None:
+    try:
+        for _ in range(max_iter):
+            ax = A @ x
+            lo = eq | (fl & (y + (ax - l) < 0))
+            up = ~lo & fu & (y + (ax - u) > 0)
+            W = lo | up
+            if W_prev is not None:
+                changed = int(np.count_nonzero(W != W_prev))
+                if changed == 0:
+                    break
+                if changed > max(32, 2 * changed_prev) or changed_prev <= changed > 64:
+                    return None  # churning: not converging from this start
+                changed_prev = changed
+            key = np.packbits(W).tobytes()
+            if key in seen:
+                return None  # a cycle of working sets: it cannot settle
+            seen.add(key)
+            W_prev = W
+            b = np.where(lo, l, u)[W]
+            rhs = np.concatenate([-q, b])
+            sets += 1
+            try:
+                kkt.set(W)
+                s = kkt.solve(W, rhs)
+                tol_r = 1e-14 * (1.0 + float(np.max(np.abs(rhs), initial=0.0)))
+                for _ in range(5):
+                    # residual of the unregularised system [P, A_W^T; A_W, 0]
+                    xs, yw = s[:n], s[n:]
+                    y_full = np.zeros(m)
+                    y_full[W] = yw
+                    res = rhs - np.concatenate([P @ xs + A.T @ y_full, (A @ xs)[W]])
+                    if float(np.max(np.abs(res), initial=0.0)) <= tol_r:
+                        break
+                    s = s + kkt.solve(W, res)
+            except Exception:
+                return None
+            if not np.all(np.isfinite(s)):
+                return None
+            x = s[:n]
+            y = np.zeros(m)
+            y[W] = s[n:]
+    finally:
         if stats is not None:
             stats.update(sets=sets, factorisations=kkt.factorisations - f0)
-
-    for _ in range(max_iter):
-        ax = A @ x
-        lo = eq | (fl & (y + (ax - l) < 0))
-        up = ~lo & fu & (y + (ax - u) > 0)
-        W = lo | up
-        if W_prev is not None:
-            changed = int(np.count_nonzero(W != W_prev))
-            if changed == 0:
-                break
-            if changed > max(32, 2 * changed_prev) or changed_prev <= changed > 64:
-                report()
-                return None  # churning: not converging from this start
-            changed_prev = changed
-        key = np.packbits(W).tobytes()
-        if key in seen:
-            report()
-            return None  # a cycle of working sets: it cannot settle
-        seen.add(key)
-        W_prev = W
-        b = np.where(lo, l, u)[W]
-        rhs = np.concatenate([-q, b])
-        sets += 1
-        try:
-            kkt.set(W)
-            s = kkt.solve(W, rhs)
-            tol_r = 1e-14 * (1.0 + float(np.max(np.abs(rhs), initial=0.0)))
-            for _ in range(5):
-                # residual of the unregularised system [P, A_W^T; A_W, 0]
-                xs, yw = s[:n], s[n:]
-                y_full = np.zeros(m)
-                y_full[W] = yw
-                res = rhs - np.concatenate([P @ xs + A.T @ y_full, (A @ xs)[W]])
-                if float(np.max(np.abs(res), initial=0.0)) <= tol_r:
-                    break
-                s = s + kkt.solve(W, res)
-        except Exception:
-            report()
-            return None
-        if not np.all(np.isfinite(s)):
-            report()
-            return None
-        x = s[:n]
-        y = np.zeros(m)
-        y[W] = s[n:]
-    report()
     stat, prim, comp = _qp_residuals(P, q, A, l, u, x, y)
     if stat <= 1e-9 * scale_q and prim <= 1e-9 * scale_b and comp <= 1e-9 * scale_q * scale_b:
         return x, y
