@@ -557,33 +557,31 @@ def test_sharded_batch_is_split_across_devices():
         C = importlib.import_module("lpjax.collision.clearance")
         assert len(jax.devices()) == 2 and C._lanes() == 2
         rng = np.random.default_rng(0)
-        n = 300
+        # two tiles per device: the traced batch needs no padding, so the outputs of
+        # a user's jit are the kernel's own (sharded, or gathered by a replicated loop)
+        n = 4 * C.TILE["regular"]
+        assert C._num_tiles(n, C.DEFAULT_CHUNK_SIZE, C.TILE["regular"], 2) == 4
         pos = rng.uniform(-8, 8, (n, 3))
         quat = Rotation.random(n, random_state=0).as_quat()[:, [3, 0, 1, 2]]
         robot = lpjax.Cuboid((2.0, 1.0, 1.0), 200.0)
         obstacle = lpjax.Cuboid((10.0, 2.0, 5.0), 200.0)
         op = lpjax.Pose(np.zeros(3))
         sh = NamedSharding(Mesh(np.array(jax.devices()), ("pairs",)), PartitionSpec("pairs"))
-        # the kernel on sharded leaves: each device keeps (computes) its half
-        batch, leaves = C._leaves(robot, lpjax.Pose(pos, quat), obstacle, op)
-        flat = [x.reshape((n,) + x.shape[1:]) for x in leaves]
-        tiles = C._num_tiles(n, C.DEFAULT_CHUNK_SIZE, C.TILE["regular"], 2)
-        flat = [jax.device_put(x, sh) for x in C._pad(flat, tiles * C.TILE["regular"])]
-        value = C._clearance_flat(
-            tuple(flat), bent=False, iters=10, pieces=1, starts=1, lanes=2
-        )[0]
+        def run(p, q):
+            return C.clearance(robot, lpjax.Pose(p, q), obstacle, op).value
+        value = jax.jit(run)(jax.device_put(pos, sh), jax.device_put(quat, sh))
         assert value.sharding.spec == PartitionSpec("pairs"), value.sharding
-        half = tiles * C.TILE["regular"] // 2
-        assert [s.data.shape[0] for s in value.addressable_shards] == [half, half]
+        assert [s.data.shape[0] for s in value.addressable_shards] == [n // 2, n // 2]
         # the eager program too, on one chunk per device: the pairs fill the first k
         # tiles of each lane (kp pairs), only those are computed
+        batch, leaves = C._leaves(robot, lpjax.Pose(pos, quat), obstacle, op)
         chunk = C.DEFAULT_CHUNK_SIZE
         k = -(-n // (2 * C.TILE["regular"]))
         kp = k * C.TILE["regular"]
+        assert 2 * kp == n and kp < chunk  # a lane's last tiles hold no pairs
         full = []
         for x in leaves:
-            x = np.asarray(x).reshape((n,) + x.shape[1:])
-            x = np.concatenate([x, np.repeat(x[:1], 2 * kp - n, 0)]).reshape((2, kp) + x.shape[1:])
+            x = np.asarray(x).reshape((n,) + x.shape[1:]).reshape((2, kp) + x.shape[1:])
             x = np.concatenate([x, np.repeat(x[:, :1], chunk - kp, 1)], 1)
             full.append(jax.device_put(x.reshape((2 * chunk,) + x.shape[2:]), sh))
         # (the arguments as clearance passes them: the eager call below reuses this program)
@@ -594,22 +592,19 @@ def test_sharded_batch_is_split_across_devices():
         n_eager = C._clearance_eager._cache_size()
         assert ev.sharding.spec == PartitionSpec("pairs"), ev.sharding
         assert [s.data.shape[0] for s in ev.addressable_shards] == [chunk, chunk]
-        def run(p, q):
-            return C.clearance(robot, lpjax.Pose(p, q), obstacle, op).value
-        jitted = np.asarray(jax.jit(run)(jax.device_put(pos, sh), jax.device_put(quat, sh)))
         eager = np.asarray(run(pos, quat))
         assert C._clearance_eager._cache_size() == n_eager  # the same program
         ev = np.asarray(ev).reshape(2, chunk)[:, :kp].reshape(-1)[:n]
         np.testing.assert_array_equal(ev, eager)
-        np.testing.assert_allclose(np.asarray(value)[:n], eager, rtol=1e-12, atol=1e-14)
         # a user's own jit compiles the kernel in another context: last bits only
-        np.testing.assert_allclose(jitted, eager, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(np.asarray(value), eager, rtol=1e-12, atol=1e-14)
         print(json.dumps(eager.tolist()))
         """
     two = np.array(json.loads(_run_two_devices(code).strip().splitlines()[-1]))
+    n = 4 * importlib.import_module("lpjax.collision.clearance").TILE["regular"]
     rng = np.random.default_rng(0)
-    pos = rng.uniform(-8, 8, (300, 3))
-    quat = Rotation.random(300, random_state=0).as_quat()[:, [3, 0, 1, 2]]
+    pos = rng.uniform(-8, 8, (n, 3))
+    quat = Rotation.random(n, random_state=0).as_quat()[:, [3, 0, 1, 2]]
     one = clearance(
         lpjax.Cuboid((2.0, 1.0, 1.0), 200.0),
         lpjax.Pose(pos, quat),
