@@ -596,6 +596,11 @@ def test_sharded_batch_is_split_across_devices():
         assert C._clearance_eager._cache_size() == n_eager  # the same program
         ev = np.asarray(ev).reshape(2, chunk)[:, :kp].reshape(-1)[:n]
         np.testing.assert_array_equal(ev, eager)
+        # a batch that fills the second lane's tile with copies of its first pair only
+        # partly: the same program, and each pair's bits wherever it lands
+        part = np.asarray(run(pos[:300], quat[:300]))
+        assert C._clearance_eager._cache_size() == n_eager
+        np.testing.assert_array_equal(part, eager[:300])
         # a user's own jit compiles the kernel in another context: last bits only
         np.testing.assert_allclose(np.asarray(value), eager, rtol=1e-12, atol=1e-14)
         print(json.dumps(eager.tolist()))
