@@ -574,14 +574,14 @@ def test_sharded_batch_is_split_across_devices():
         assert [s.data.shape[0] for s in value.addressable_shards] == [n // 2, n // 2]
         # the eager program too, on one chunk per device: the pairs fill the first k
         # tiles of each lane (kp pairs), only those are computed
-        batch, leaves = C._leaves(robot, lpjax.Pose(pos, quat), obstacle, op)
+        _, leaves = C._leaves(robot, lpjax.Pose(pos, quat), obstacle, op)
         chunk = C.DEFAULT_CHUNK_SIZE
         k = -(-n // (2 * C.TILE["regular"]))
         kp = k * C.TILE["regular"]
         assert 2 * kp == n and kp < chunk  # a lane's last tiles hold no pairs
         full = []
         for x in leaves:
-            x = np.asarray(x).reshape((n,) + x.shape[1:]).reshape((2, kp) + x.shape[1:])
+            x = np.asarray(x).reshape((2, kp) + x.shape[1:])  # lane-major halves
             x = np.concatenate([x, np.repeat(x[:, :1], chunk - kp, 1)], 1)
             full.append(jax.device_put(x.reshape((2 * chunk,) + x.shape[2:]), sh))
         # (the arguments as clearance passes them: the eager call below reuses this program)
