@@ -240,13 +240,22 @@ def test_grid_matches_single_calls(form, bent):
 @pytest.mark.parametrize("bent", [False, True])
 def test_jacobian_matches_finite_differences(form, bent):
     # the closed-form Jacobians (collision/_grid_jacobian.py) of both robot kinds
-    # against central differences
-    robot, rp, obstacles, op, v, lam = _grid_inputs(t=3, m=2, bent=bent, seed=4)
+    # against central differences. The grid has the sizes and the per-node shape
+    # parameters of the per-node cases of the closed-form-vs-autodiff tests below,
+    # so the Jacobian is the program compiled there (the persistent compilation cache
+    # serves it; only the values differ).
+    t, m = (8, 4) if bent else (6, 4)
+    robot, rp, obstacles, op, v, lam = _grid_inputs(t=t, m=m, bent=bent, seed=4)
+    per_node = dict(half_lengths=jnp.tile(robot.half_lengths, (t, 1)), p=jnp.asarray(np.full(t, 200.0)))
+    if bent:
+        robot = build(lpjax.BentCuboid, curvature=robot.curvature, **per_node)
+    else:
+        robot = build(lpjax.Cuboid, **per_node)
     jac = residuals_and_jacobian(form, robot, rp, obstacles, op, v, lam)
     base = jac.residuals.stacked()
     k = 14 if bent else 6
-    assert jac.v.shape == (3, 2, k, 3) and jac.quaternion.shape == (3, 2, k, 4)
-    assert jac.position.shape == (3, 2, k, 3) and jac.curvature.shape == (3, 2, k)
+    assert jac.v.shape == (t, m, k, 3) and jac.quaternion.shape == (t, m, k, 4)
+    assert jac.position.shape == (t, m, k, 3) and jac.curvature.shape == (t, m, k)
     h = 1e-6
 
     def stacked(
