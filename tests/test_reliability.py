@@ -4,7 +4,8 @@ The small-sample twin of benchmarks/fuzz.py (which runs >= 10^6 poses per family
 the same sampler (p in {2, ..., 1000}, curvature in {-1, ..., 1} where valid,
 aspect ratios 1:1000, centre distances log-uniform in [1e-9, 1e6], random
 rotations), seeded. The independent references are: ``numpy.isfinite`` for the
-finiteness claims, an unchunked evaluation for the chunked one, the bytes of a
+finiteness claims, an evaluation in the smallest chunks (another compiled program)
+for the default-chunked one, the bytes of a
 second evaluation (in this process and in two fresh interpreters) for
 determinism, and central finite differences for the forward-mode gradient (so
 the gradient check cannot pass with a gradient that is finite but wrong, e.g.
@@ -45,7 +46,10 @@ _spec.loader.exec_module(fuzz)
 
 POSES_PER_FAMILY = 500  # 6 families -> 3000 poses
 SEED = 20260613
-UNCHUNKED = 1 << 20  # chunk_size above the batch: one call (of another program), one loop
+# The smallest chunks: two tiles per lane and call (chunk_size is rounded up to that), so
+# many calls of another compiled program than the default's; for regular robots the
+# program of test_clearance's chunked calls (the persistent compilation cache serves it).
+SMALL_CHUNK = 64
 
 
 def _concat(samples: list[dict]) -> dict:
@@ -191,23 +195,23 @@ def _subset(sampled, idx):
 def chunk_pair(sampled):
     _, (robot, rp, obstacle, op), chunked = sampled  # default chunks, one call each
     assert rp.position.shape[0] > DEFAULT_CHUNK_SIZE  # so `chunked` took several calls
-    c = lpjax.clearance(robot, rp, obstacle, op, chunk_size=UNCHUNKED)  # one call
+    c = lpjax.clearance(robot, rp, obstacle, op, chunk_size=SMALL_CHUNK)
     return c, chunked
 
 
-def test_chunked_equals_unchunked_where_converged(chunk_pair):
+def test_default_chunks_equal_smallest_chunks_where_converged(chunk_pair):
     c, chunked = chunk_pair
     conv = np.asarray(c.converged)
     assert conv.mean() > 0.8
-    _assert_bit_identical(chunked, c, what="default chunks vs unchunked")
+    _assert_bit_identical(chunked, c, what="default vs smallest chunks")
 
 
-def test_chunked_equals_unchunked_all_pairs(chunk_pair):
+def test_default_chunks_equal_smallest_chunks_all_pairs(chunk_pair):
     """Bit-identical on every pair, the non-converged ones included (where a last-bit
     difference of the vectorised code would grow to ~1e-4), ``iterations`` too."""
     c, chunked = chunk_pair
     assert (~np.asarray(c.converged)).sum() >= 10  # the pairs this test is about
-    _assert_bit_identical(chunked, c, what="default chunks vs unchunked")
+    _assert_bit_identical(chunked, c, what="default vs smallest chunks")
 
 
 def test_result_independent_of_batch_size_and_position(sampled):
