@@ -246,7 +246,9 @@ def test_jacobian_matches_finite_differences(form, bent):
     # serves it; only the values differ).
     t, m = (8, 4) if bent else (6, 4)
     robot, rp, obstacles, op, v, lam = _grid_inputs(t=t, m=m, bent=bent, seed=4)
-    per_node = dict(half_lengths=jnp.tile(robot.half_lengths, (t, 1)), p=jnp.asarray(np.full(t, 200.0)))
+    per_node = dict(
+        half_lengths=jnp.tile(robot.half_lengths, (t, 1)), p=jnp.asarray(np.full(t, 200.0))
+    )
     if bent:
         robot = build(lpjax.BentCuboid, curvature=robot.curvature, **per_node)
     else:
