@@ -401,6 +401,54 @@ def test_eager_derivatives_reuse_the_eager_solver_program(monkeypatch):
     assert mod._clearance_eager._cache_size() == eager
 
 
+def test_eager_derivatives_of_every_size_and_input_share_one_jacobian_program(monkeypatch):
+    """Eager jvp, grad and jacrev, of batches of 1 and 300 pairs, with respect to the
+    robot position, the obstacle half-lengths or the robot exponent, all run the one
+    eager Jacobian program (at most one compilation, none of the traced tangent
+    program), and give the tangents of the traced rule (``jax.jit`` of the jvp of the
+    300 pairs: another program) to rounding."""
+    mod = importlib.import_module("lpjax.collision.clearance")
+    traced_calls = []
+
+    def spy(*args, **kwargs):
+        traced_calls.append(1)
+        return traced(*args, **kwargs)
+
+    traced = mod._clearance_tangents
+    monkeypatch.setattr(mod, "_clearance_tangents", spy)
+    rng = np.random.default_rng(21)
+    q = lpjax.Pose.from_axis_angle((1.0, 2.0, 0.5), 0.7).quaternion
+    op = lpjax.Pose(jnp.zeros(3))
+
+    def value(x, hl, p):
+        robot = build(lpjax.Cuboid, half_lengths=jnp.array([2.0, 1.0, 1.0]), p=p)
+        obstacle = build(lpjax.Cuboid, half_lengths=hl, p=jnp.asarray(8.0))
+        return clearance(robot, lpjax.Pose(x, q), obstacle, op).value
+
+    hl, p = jnp.array([3.0, 2.0, 1.0]), jnp.asarray(8.0)
+    before = mod._jacobian_eager._cache_size()
+    for n in (1, 300):
+        x = jnp.asarray(rng.uniform(4.0, 6.0, (n, 3)))
+        dx = jnp.asarray(rng.normal(size=(n, 3)))
+        _, t = jax.jvp(lambda x_: value(x_, hl, p), (x,), (dx,))
+        if n > 1:  # (one traced program: ~15 s to compile)
+            with monkeypatch.context() as m:
+                m.setattr(mod, "_clearance_tangents", traced)  # the traced rule's program
+                t_jit = jax.jit(lambda x_, d: jax.jvp(lambda z: value(z, hl, p), (x_,), (d,))[1])
+                t_jit = t_jit(x, dx)
+            np.testing.assert_allclose(np.asarray(t), np.asarray(t_jit), rtol=1e-12, atol=1e-15)
+        g_hl = jax.grad(lambda h, x=x: value(x, h, p).sum())(hl)
+        e0 = jnp.array([1.0, 0.0, 0.0])
+        _, t_hl = jax.jvp(lambda h, x=x: value(x, h, p).sum(), (hl,), (e0,))
+        assert float(g_hl[0]) == pytest.approx(float(t_hl), rel=1e-12, abs=1e-15)
+        j_p = jax.jacrev(lambda p_, x=x: value(x, hl, p_))(p)
+        _, t_p = jax.jvp(lambda p_, x=x: value(x, hl, p_), (p,), (jnp.asarray(1.0),))
+        assert j_p.shape == (n,) and np.any(np.asarray(t_p) != 0)
+        np.testing.assert_allclose(np.asarray(j_p), np.asarray(t_p), rtol=1e-12, atol=1e-15)
+    assert mod._jacobian_eager._cache_size() - before <= 1
+    assert not traced_calls
+
+
 @pytest.mark.slow  # 30 s of compilation in the default suite (CI 2026-12-24)
 def test_second_derivatives_forward_over_forward():
     """d^2 value / d position^2 by jacfwd(jacfwd) (the implicit rule differentiated

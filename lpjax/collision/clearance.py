@@ -57,10 +57,17 @@ no derivative flows through the iterations. Differentiable in both poses
 every shape parameter (half-lengths, curvature, p). The rule is defined on the
 whole batch: its primal is solved as an undifferentiated call would solve it
 (eagerly, by the one eager program below, when ``jax.jvp`` / ``jax.grad`` /
-``jax.jacfwd`` are applied to an eager call), and the tangents come from a
-separate program without the Newton iterations, compiled per bucket of batch
-sizes (about 6 s for a bent robot on a 2-core CPU, against ~30 s for a second
-copy of the solver). Second derivatives (tested by ``make test-slow`` only):
+``jax.jacfwd`` / ``jax.jacrev`` are applied to an eager call), and the tangents
+come from a separate program without the Newton iterations. With concrete primals
+(those eager derivatives) that program is, like the eager primal one, a single
+compiled program per robot kind: it returns each pair's (5, 23) Jacobian of
+(value, point, multiplier) with respect to its leaves, chunk by chunk, and the
+tangents are its contraction with the leaves' tangents (chunk by chunk for a
+``jvp``; over the whole batch, 920 bytes a pair, for ``grad`` and ``jacfwd``), so no
+batch size and no choice of differentiated inputs, forward or reverse, compiles
+another one. Under a transformation of the primal (a ``jit`` of the derivative, a
+second derivative) the tangents are a traced ``lax.map`` over the padded batch,
+compiled per bucket of batch sizes. Second derivatives (tested by ``make test-slow`` only):
 ``jax.hessian``, ``jax.jacfwd(jax.jacfwd(f))`` and ``jax.jacrev(jax.jacfwd(f))``
 agree with finite differences of the gradient and with each other, in the poses,
 the curvature and both exponents (regular and bent robots, 2026-12-24). The
@@ -485,6 +492,48 @@ def _clearance_tangents(leaves, dleaves, outs, *, bent, lanes):
     return _by_lane(tuple(leaves) + tuple(dleaves) + tuple(outs), tile, lanes, run)
 
 
+def _pair_jacobian(th, o, bent):
+    """(5, D): the tangents of one pair's (value, point, multiplier) as a linear map
+    of the tangents of its leaves ``th`` (flattened and concatenated, D = 23), at its
+    primal outputs and masks ``o`` (the 7 of :func:`_tile_outputs`): the Jacobian of
+    :func:`_tangents`, which is linear in the leaf tangents (only the contraction
+    with them is evaluated per column; the KKT matrices do not depend on them)."""
+    sizes = [int(np.prod(x.shape)) for x in th]
+    cuts = np.cumsum(sizes)[:-1].tolist()
+
+    def lin(d):
+        parts = tuple(p.reshape(x.shape) for p, x in zip(jnp.split(d, cuts), th, strict=True))
+        dv, dp, dm, _, _ = _tangents(th, parts, o[:5], (o[5] > 0.5, o[6] > 0.5), bent)
+        return jnp.concatenate([dv[None], dp, dm[None]])
+
+    return jax.jacfwd(lin)(jnp.zeros(sum(sizes)))
+
+
+@functools.partial(jax.jit, static_argnames=("bent", "lanes"))
+def _jacobian_eager(arrays, active, *, bent, lanes):
+    """The program every eager derivative runs: :func:`_pair_jacobian` of every pair of
+    one chunk per lane (``arrays``: the 9 leaves, then the 7 primal outputs), only the
+    first ``active`` tiles of each lane computed (traced, as in
+    :func:`_clearance_eager`: one program for every batch size, and for whichever
+    inputs are differentiated, forward or reverse)."""
+    k = len(arrays) - 7
+
+    def one_tile(ts):
+        return (jax.vmap(lambda *z: _pair_jacobian(z[:k], z[k:], bent))(*ts),)
+
+    def run(tiles):
+        m, tile = tiles[0].shape[:2]
+        flat = tuple(x.reshape((m * tile,) + x.shape[2:]) for x in tiles)
+
+        def block(at):
+            return one_tile(tuple(jax.lax.dynamic_slice_in_dim(x, at, tile) for x in flat))
+
+        outs = blocks_in_place(block, active, lambda i: i * tile, m * tile)
+        return tuple(o.reshape((m, tile) + o.shape[1:]) for o in outs)
+
+    return _by_lane(arrays, TILE["bent" if bent else "regular"], lanes, run)
+
+
 @functools.cache
 def _batch_fn(bent: bool, pieces: int, starts: int, lanes: int, chunk: int):
     """``batch(flat, iters)``: the 7 outputs of :func:`_tile_outputs` (5 results and 2 case
@@ -510,11 +559,38 @@ def _batch_fn(bent: bool, pieces: int, starts: int, lanes: int, chunk: int):
             # under its partial-evaluation trace, whose rule for a jit call rebuilds the
             # program (a second compilation of the eager program). Evaluate here, with
             # the one compiled program.
+            def call(piece, k):
+                return _clearance_eager(tuple(_spread(piece, lanes)), k, **static)
+
             with _EVAL_CONTEXT():
-                return _eager_chunks(list(flat), n, chunk, lanes, static)
+                return _eager_chunks(list(flat), n, chunk, lanes, tile, call)
         total = _num_tiles(n, chunk, tile, lanes) * tile
         outs = _clearance_flat(tuple(_spread(_pad(list(flat), total), lanes)), **static)
         return [o[:n] for o in outs]
+
+    def _eager_tangents(arrays, dflat, n):
+        """(n, 5) tangents of (value, point, multiplier) along ``dflat`` from the
+        concrete leaves and primal outputs ``arrays``: the pairs' Jacobians
+        (:func:`_pair_jacobian`) by :func:`_jacobian_eager`, chunk by chunk.
+        Concrete tangents (an eager jvp) are contracted chunk by chunk, so only the
+        tangents are kept; traced ones (grad, or a vmap of jvp as in jacfwd) are
+        contracted with the whole batch's Jacobians, (n, 5, 23)."""
+
+        def call(piece, k):
+            return _jacobian_eager(tuple(_spread(piece, lanes)), k, bent=bent, lanes=lanes)
+
+        if is_concrete(dflat):
+            dcat = np.concatenate([np.asarray(x).reshape(n, -1) for x in dflat], axis=1)
+
+            def contract(i, c, kept):
+                return [np.einsum("nod,nd->no", kept[0], dcat[i : i + c])]
+
+            with _EVAL_CONTEXT():
+                return _eager_chunks(arrays, n, chunk, lanes, tile, call, contract)[0]
+        with _EVAL_CONTEXT():
+            jac = _eager_chunks(arrays, n, chunk, lanes, tile, call)[0]
+        dcat = jnp.concatenate([x.reshape(n, -1) for x in dflat], axis=1)
+        return jnp.einsum("nod,nd->no", jac, dcat)
 
     @jax.custom_jvp
     def batch(flat, iters):
@@ -528,6 +604,13 @@ def _batch_fn(bent: bool, pieces: int, starts: int, lanes: int, chunk: int):
         # Newton iterations.
         outs = batch(flat, iters)
         n = flat[0].shape[0]
+        masks = tuple(jnp.zeros_like(x) for x in outs[5:])  # piecewise constant
+        if is_concrete(flat, outs):
+            # Concrete primals (an eager jvp, grad, jacfwd or jacrev): each pair's
+            # Jacobian from the one eager program, then contracted with the tangents.
+            d = _eager_tangents(list(flat) + list(outs), dflat, n)
+            zero = jnp.zeros_like(outs[3])
+            return tuple(outs), (d[:, 0], d[:, 1:4], d[:, 4], zero, zero) + masks
         total = _num_tiles(n, chunk, tile, lanes) * tile
         zeros = [jnp.zeros((total - n,) + x.shape[1:], x.dtype) for x in dflat]
         d = _clearance_tangents(
@@ -537,23 +620,23 @@ def _batch_fn(bent: bool, pieces: int, starts: int, lanes: int, chunk: int):
             bent=bent,
             lanes=lanes,
         )
-        masks = tuple(jnp.zeros_like(x) for x in outs[5:])  # piecewise constant
         return tuple(outs), tuple(x[:n] for x in d) + masks
 
     return batch
 
 
-def _eager_chunks(flat: list[Array], n: int, chunk: int, lanes: int, static) -> list[Array]:
-    """Eager batches (module docstring, Batching): ``lanes * chunk`` pairs per call of
-    the one program :func:`_clearance_eager`, each lane computing only the tiles that
-    hold pairs. The pairs of a call fill the first ``k`` tiles of every lane (``k`` as
-    small as they allow), the other tiles carry copies of the first pair and are not
-    computed."""
-    tile = TILE["bent" if static["bent"] else "regular"]
+def _eager_chunks(flat, n, chunk, lanes, tile, call, post=None) -> list[Array]:
+    """Eager batches (module docstring, Batching): ``lanes * chunk`` pairs of ``flat``
+    per ``call(piece, k)`` of one compiled program (:func:`_clearance_eager`,
+    :func:`_jacobian_eager`), each lane computing only the tiles that hold pairs.
+    The pairs of a call fill the first ``k`` tiles of every lane (``k`` as small as
+    they allow), the other tiles carry copies of the first pair and are not
+    computed. ``post(i, c, outs)``, if given, maps the host outputs of the ``c``
+    pairs from ``i`` on before they are kept (so that only its result is kept)."""
     per_chunk = chunk // tile
     step = lanes * chunk
     host = [np.asarray(x) for x in flat]
-    parts: list[list[np.ndarray]] = [[] for _ in range(7)]  # the kernel's 7 outputs
+    parts: list[list[np.ndarray]] | None = None
     for i in range(0, n, step):
         c = min(step, n - i)
         k = -(-c // (tile * lanes))  # tiles per lane that hold pairs (<= per_chunk)
@@ -569,15 +652,21 @@ def _eager_chunks(flat: list[Array], n: int, chunk: int, lanes: int, static) -> 
                 buf[:, :k] = seg
                 seg = buf.reshape((step,) + core)
             piece.append(seg)
-        outs = _clearance_eager(
-            tuple(_spread(piece, lanes)), jnp.asarray(k, dtype=jnp.int32), **static
-        )
-        for acc, o in zip(parts, outs, strict=True):
+        outs = call(piece, jnp.asarray(k, dtype=jnp.int32))
+        kept = []
+        for o in outs:
             o = np.asarray(o)
             if not full:
                 o = o.reshape((lanes, per_chunk, tile) + o.shape[1:])[:, :k]
                 o = o.reshape((lanes * k * tile,) + o.shape[3:])[:c]
+            kept.append(o)
+        if post is not None:
+            kept = post(i, c, kept)
+        if parts is None:
+            parts = [[] for _ in kept]
+        for acc, o in zip(parts, kept, strict=True):
             acc.append(o)
+    assert parts is not None
     return [jnp.asarray(acc[0] if len(acc) == 1 else np.concatenate(acc)) for acc in parts]
 
 
