@@ -456,19 +456,27 @@ def _clearance_eager(leaves, active, *, bent, iters, pieces, starts, lanes):
     :func:`_clearance_flat`, which is only ever given tracers."""
 
     def loop(tiles, vpair):
-        m, tile = tiles[0].shape[:2]
-        flat = tuple(x.reshape((m * tile,) + x.shape[2:]) for x in tiles)
-
-        def block(at):
-            return vpair(tuple(jax.lax.dynamic_slice_in_dim(x, at, tile) for x in flat))
-
-        outs = blocks_in_place(block, active, lambda i: i * tile, m * tile)
-        return tuple(o.reshape((m, tile) + o.shape[1:]) for o in outs)
+        return _first_tiles(tiles, active, vpair)
 
     return _tiled_pairs(
         leaves, bent=bent, iters=iters, pieces=pieces, starts=starts, lanes=lanes, loop=loop,
         min_tiles=1,
     )  # fmt: skip
+
+
+def _first_tiles(tiles, active, per_tile):
+    """``per_tile`` (a tuple of one tile's arrays -> a tuple of outputs) over the first
+    ``active`` (traced) of the ``m`` tiles of ``tiles`` (arrays of shape
+    ``(m, tile, ...)``), in one :func:`blocks_in_place` loop; the outputs of the other
+    tiles are zeros."""
+    m, tile = tiles[0].shape[:2]
+    flat = tuple(x.reshape((m * tile,) + x.shape[2:]) for x in tiles)
+
+    def block(at):
+        return per_tile(tuple(jax.lax.dynamic_slice_in_dim(x, at, tile) for x in flat))
+
+    outs = blocks_in_place(block, active, lambda i: i * tile, m * tile)
+    return tuple(o.reshape((m, tile) + o.shape[1:]) for o in outs)
 
 
 @functools.partial(jax.jit, static_argnames=("bent", "lanes"))
@@ -522,14 +530,7 @@ def _jacobian_eager(arrays, active, *, bent, lanes):
         return (jax.vmap(lambda *z: _pair_jacobian(z[:k], z[k:], bent))(*ts),)
 
     def run(tiles):
-        m, tile = tiles[0].shape[:2]
-        flat = tuple(x.reshape((m * tile,) + x.shape[2:]) for x in tiles)
-
-        def block(at):
-            return one_tile(tuple(jax.lax.dynamic_slice_in_dim(x, at, tile) for x in flat))
-
-        outs = blocks_in_place(block, active, lambda i: i * tile, m * tile)
-        return tuple(o.reshape((m, tile) + o.shape[1:]) for o in outs)
+        return _first_tiles(tiles, active, one_tile)
 
     return _by_lane(arrays, TILE["bent" if bent else "regular"], lanes, run)
 
