@@ -544,9 +544,11 @@ def _batch_fn(bent: bool, pieces: int, starts: int, lanes: int, chunk: int):
     The rule solves the primal the way an undifferentiated call does (the one eager
     program :func:`_clearance_eager` when the primal inputs are concrete, as they are
     in an eager ``jax.jvp`` / ``jax.grad``; :func:`_clearance_flat` under ``jit``) and
-    adds the tangents by :func:`_clearance_tangents`, so differentiating an eager call
-    compiles the small tangent program, not a second copy of the Newton solver (bent
-    robot, 2-core CPU: ~30 s each for ``jvp`` and for ``grad`` before). ``iters`` is
+    adds the tangents: from the pairs' Jacobians of the one eager program
+    :func:`_jacobian_eager` for concrete primals, by :func:`_clearance_tangents` for
+    traced ones. Differentiating an eager call so compiles one small program per robot
+    kind, not a second copy of the Newton solver (bent robot, 2-core CPU: ~30 s each
+    for ``jvp`` and for ``grad`` before). ``iters`` is
     a traced integer argument (its tangent, float0, is ignored): a custom_jvp
     function may not close over a traced value that a differentiation transform then
     sees."""
