@@ -58,16 +58,18 @@ every shape parameter (half-lengths, curvature, p). The rule is defined on the
 whole batch: its primal is solved as an undifferentiated call would solve it
 (eagerly, by the one eager program below, when ``jax.jvp`` / ``jax.grad`` /
 ``jax.jacfwd`` / ``jax.jacrev`` are applied to an eager call), and the tangents
-come from a separate program without the Newton iterations. With concrete primals
-(those eager derivatives) that program is, like the eager primal one, a single
-compiled program per robot kind: it returns each pair's (5, 23) Jacobian of
-(value, point, multiplier) with respect to its leaves, chunk by chunk, and the
-tangents are its contraction with the leaves' tangents (chunk by chunk for a
-``jvp``; over the whole batch, 920 bytes a pair, for ``grad`` and ``jacfwd``), so no
-batch size and no choice of differentiated inputs, forward or reverse, compiles
-another one. Under a transformation of the primal (a ``jit`` of the derivative, a
-second derivative) the tangents are a traced ``lax.map`` over the padded batch,
-compiled per bucket of batch sizes. Second derivatives (tested by ``make test-slow`` only):
+come from a separate program without the Newton iterations. Where the rule sees
+concrete primals (an eager ``jax.jvp``, ``jax.grad``, ``jax.vjp``, ``jax.jacrev``)
+that program is, like the eager primal one, a single compiled program per robot
+kind: it returns each pair's (5, 23) Jacobian of (value, point, multiplier) with
+respect to its leaves, chunk by chunk, and the tangents are its contraction with
+the leaves' tangents (chunk by chunk for a ``jvp``; over the whole batch, 920 bytes
+a pair, for reverse mode), so no batch size and no choice of differentiated inputs
+compiles another one. Where JAX traces the rule (``jax.jacfwd`` and any other
+``vmap`` of a ``jvp``, which turn the rule into a jaxpr; a ``jit`` of the
+derivative; a second derivative) the tangents are a traced ``lax.map`` over the
+padded batch, compiled per bucket of batch sizes (regular robot: ~3.5 s on a
+2-core CPU, 2026-12-24). Second derivatives (tested by ``make test-slow`` only):
 ``jax.hessian``, ``jax.jacfwd(jax.jacfwd(f))`` and ``jax.jacrev(jax.jacfwd(f))``
 agree with finite differences of the gradient and with each other, in the poses,
 the curvature and both exponents (regular and bent robots, 2026-12-24). The
@@ -576,8 +578,8 @@ def _batch_fn(bent: bool, pieces: int, starts: int, lanes: int, chunk: int):
         concrete leaves and primal outputs ``arrays``: the pairs' Jacobians
         (:func:`_pair_jacobian`) by :func:`_jacobian_eager`, chunk by chunk.
         Concrete tangents (an eager jvp) are contracted chunk by chunk, so only the
-        tangents are kept; traced ones (grad, or a vmap of jvp as in jacfwd) are
-        contracted with the whole batch's Jacobians, (n, 5, 23)."""
+        tangents are kept; traced ones (reverse mode: grad, vjp, jacrev linearise the
+        rule) are contracted with the whole batch's Jacobians, (n, 5, 23)."""
 
         def call(piece, k):
             return _jacobian_eager(tuple(_spread(piece, lanes)), k, bent=bent, lanes=lanes)
@@ -609,8 +611,9 @@ def _batch_fn(bent: bool, pieces: int, starts: int, lanes: int, chunk: int):
         n = flat[0].shape[0]
         masks = tuple(jnp.zeros_like(x) for x in outs[5:])  # piecewise constant
         if is_concrete(flat, outs):
-            # Concrete primals (an eager jvp, grad, jacfwd or jacrev): each pair's
-            # Jacobian from the one eager program, then contracted with the tangents.
+            # Concrete primals (an eager jvp, grad, vjp or jacrev; jacfwd traces this
+            # rule): each pair's Jacobian from the one eager program, then contracted
+            # with the tangents.
             d = _eager_tangents(list(flat) + list(outs), dflat, n)
             zero = jnp.zeros_like(outs[3])
             return tuple(outs), (d[:, 0], d[:, 1:4], d[:, 4], zero, zero) + masks
