@@ -406,7 +406,8 @@ def test_eager_derivatives_of_every_size_and_input_share_one_jacobian_program(mo
     robot position, the obstacle half-lengths or the robot exponent, all run the one
     eager Jacobian program (at most one compilation, none of the traced tangent
     program), and give the tangents of the traced rule (``jax.jit`` of the jvp of the
-    300 pairs: another program) to rounding."""
+    300 pairs: another program) to rounding. Reverse mode keeps only the Jacobian
+    columns of the differentiated leaves."""
     mod = importlib.import_module("lpjax.collision.clearance")
     traced_calls = []
 
@@ -416,6 +417,15 @@ def test_eager_derivatives_of_every_size_and_input_share_one_jacobian_program(mo
 
     traced = mod._clearance_tangents
     monkeypatch.setattr(mod, "_clearance_tangents", spy)
+    kept = []  # the shape of the first output of every eager chunked evaluation
+    chunks = mod._eager_chunks
+
+    def spy_chunks(*args, **kwargs):
+        out = chunks(*args, **kwargs)
+        kept.append(out[0].shape)
+        return out
+
+    monkeypatch.setattr(mod, "_eager_chunks", spy_chunks)
     rng = np.random.default_rng(21)
     q = lpjax.Pose.from_axis_angle((1.0, 2.0, 0.5), 0.7).quaternion
     op = lpjax.Pose(jnp.zeros(3))
@@ -438,10 +448,12 @@ def test_eager_derivatives_of_every_size_and_input_share_one_jacobian_program(mo
                 t_jit = t_jit(x, dx)
             np.testing.assert_allclose(np.asarray(t), np.asarray(t_jit), rtol=1e-12, atol=1e-15)
         g_hl = jax.grad(lambda h, x=x: value(x, h, p).sum())(hl)
+        assert kept[-1] == (n, 5, 3)  # reverse mode keeps the obstacle half-lengths' columns
         e0 = jnp.array([1.0, 0.0, 0.0])
         _, t_hl = jax.jvp(lambda h, x=x: value(x, h, p).sum(), (hl,), (e0,))
         assert float(g_hl[0]) == pytest.approx(float(t_hl), rel=1e-12, abs=1e-15)
         j_p = jax.jacrev(lambda p_, x=x: value(x, hl, p_))(p)
+        assert kept[-1] == (n, 5, 1)  # and only the robot exponent's here
         _, t_p = jax.jvp(lambda p_, x=x: value(x, hl, p_), (p,), (jnp.asarray(1.0),))
         assert j_p.shape == (n,) and np.any(np.asarray(t_p) != 0)
         np.testing.assert_allclose(np.asarray(j_p), np.asarray(t_p), rtol=1e-12, atol=1e-15)

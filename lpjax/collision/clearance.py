@@ -63,9 +63,10 @@ concrete primals (an eager ``jax.jvp``, ``jax.grad``, ``jax.vjp``, ``jax.jacrev`
 that program is, like the eager primal one, a single compiled program per robot
 kind: it returns each pair's (5, 23) Jacobian of (value, point, multiplier) with
 respect to its leaves, chunk by chunk, and the tangents are its contraction with
-the leaves' tangents (chunk by chunk for a ``jvp``; over the whole batch, 920 bytes
-a pair, for reverse mode), so no batch size and no choice of differentiated inputs
-compiles another one. Where JAX traces the rule (``jax.jacfwd`` and any other
+the leaves' tangents (chunk by chunk for a ``jvp``; over the whole batch for reverse
+mode, which keeps 40 bytes a pair per differentiated coordinate: 120 for a gradient in
+the robot position, 920 at most), so no batch size and no choice of differentiated
+inputs compiles another one. Where JAX traces the rule (``jax.jacfwd`` and any other
 ``vmap`` of a ``jvp``, which turn the rule into a jaxpr; a ``jit`` of the
 derivative; a second derivative) the tangents are a traced ``lax.map`` over the
 padded batch, compiled per bucket of batch sizes (regular robot: ~3.5 s on a
@@ -579,7 +580,8 @@ def _batch_fn(bent: bool, pieces: int, starts: int, lanes: int, chunk: int):
         (:func:`_pair_jacobian`) by :func:`_jacobian_eager`, chunk by chunk.
         Concrete tangents (an eager jvp) are contracted chunk by chunk, so only the
         tangents are kept; traced ones (reverse mode: grad, vjp, jacrev linearise the
-        rule) are contracted with the whole batch's Jacobians, (n, 5, 23)."""
+        rule) are contracted with the whole batch's Jacobians, (n, 5, k), restricted
+        to the k columns of the leaves that have tangents."""
 
         def call(piece, k):
             return _jacobian_eager(tuple(_spread(piece, lanes)), k, bent=bent, lanes=lanes)
@@ -592,9 +594,18 @@ def _batch_fn(bent: bool, pieces: int, starts: int, lanes: int, chunk: int):
 
             with _EVAL_CONTEXT():
                 return _eager_chunks(arrays, n, chunk, lanes, tile, call, contract)[0]
+        # Only the columns of leaves with tangents are kept: the others' tangents are
+        # concrete zeros (a gradient in the positions keeps 3 of the 23 columns).
+        keep = [i for i, x in enumerate(dflat) if not is_concrete(x) or np.any(np.asarray(x))]
+        ends = np.cumsum([0] + [int(np.prod(x.shape[1:])) for x in dflat])
+        cols = np.concatenate([np.arange(ends[i], ends[i + 1]) for i in keep])
+
+        def take(i, c, kept):
+            return [kept[0][:, :, cols]]
+
         with _EVAL_CONTEXT():
-            jac = _eager_chunks(arrays, n, chunk, lanes, tile, call)[0]
-        dcat = jnp.concatenate([x.reshape(n, -1) for x in dflat], axis=1)
+            jac = _eager_chunks(arrays, n, chunk, lanes, tile, call, take)[0]
+        dcat = jnp.concatenate([dflat[i].reshape(n, -1) for i in keep], axis=1)
         return jnp.einsum("nod,nd->no", jac, dcat)
 
     @jax.custom_jvp
