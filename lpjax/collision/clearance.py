@@ -578,35 +578,37 @@ def _batch_fn(bent: bool, pieces: int, starts: int, lanes: int, chunk: int):
         """(n, 5) tangents of (value, point, multiplier) along ``dflat`` from the
         concrete leaves and primal outputs ``arrays``: the pairs' Jacobians
         (:func:`_pair_jacobian`) by :func:`_jacobian_eager`, chunk by chunk.
-        Concrete tangents (an eager jvp) are contracted chunk by chunk, so only the
-        tangents are kept; traced ones (reverse mode: grad, vjp, jacrev linearise the
-        rule) are contracted with the whole batch's Jacobians, (n, 5, k), restricted
-        to the k columns of the leaves that have tangents."""
+        Only the columns of the leaves that have tangents are kept (the others'
+        tangents are concrete zeros: a gradient in the robot position keeps 3 of the 23
+        columns). Concrete tangents (an eager jvp) are contracted chunk by chunk, so
+        only the tangents are kept; traced ones (reverse mode: grad, vjp, jacrev
+        linearise the rule) are contracted with the whole batch's kept columns,
+        (n, 5, k)."""
 
         def call(piece, k):
             return _jacobian_eager(tuple(_spread(piece, lanes)), k, bent=bent, lanes=lanes)
 
+        keep = [i for i, x in enumerate(dflat) if not is_concrete(x) or np.any(np.asarray(x))]
+        if not keep:  # every tangent is zero
+            return jnp.zeros((n, 5), dtype=arrays[0].dtype)
+        ends = np.cumsum([0] + [int(np.prod(x.shape[1:])) for x in dflat])
+        cols = np.concatenate([np.arange(ends[i], ends[i + 1]) for i in keep])
+        parts = [dflat[i].reshape(n, -1) for i in keep]
         if is_concrete(dflat):
-            dcat = np.concatenate([np.asarray(x).reshape(n, -1) for x in dflat], axis=1)
+            dcat = np.concatenate([np.asarray(x) for x in parts], axis=1)
 
             def contract(i, c, kept):
-                return [np.einsum("nod,nd->no", kept[0], dcat[i : i + c])]
+                return [np.einsum("nod,nd->no", kept[0][:, :, cols], dcat[i : i + c])]
 
             with _EVAL_CONTEXT():
                 return _eager_chunks(arrays, n, chunk, lanes, tile, call, contract)[0]
-        # Only the columns of leaves with tangents are kept: the others' tangents are
-        # concrete zeros (a gradient in the positions keeps 3 of the 23 columns).
-        keep = [i for i, x in enumerate(dflat) if not is_concrete(x) or np.any(np.asarray(x))]
-        ends = np.cumsum([0] + [int(np.prod(x.shape[1:])) for x in dflat])
-        cols = np.concatenate([np.arange(ends[i], ends[i + 1]) for i in keep])
 
         def take(i, c, kept):
             return [kept[0][:, :, cols]]
 
         with _EVAL_CONTEXT():
             jac = _eager_chunks(arrays, n, chunk, lanes, tile, call, take)[0]
-        dcat = jnp.concatenate([dflat[i].reshape(n, -1) for i in keep], axis=1)
-        return jnp.einsum("nod,nd->no", jac, dcat)
+        return jnp.einsum("nod,nd->no", jac, jnp.concatenate(parts, axis=1))
 
     @jax.custom_jvp
     def batch(flat, iters):
