@@ -4,7 +4,9 @@ Compares ``jax.jit`` of ``shape.level`` + ``shape.grad`` (the public, vectorised
 float64) with a straightforward vectorised numpy implementation of the same
 mathematics (overflow-free scaled Lp norm, its bounded gradient, the
 cancellation-free inverse bend map and its closed-form Jacobian), measured in the
-same run on the same points. Compile time is measured separately
+same run on the same points, with the shape passed to the jitted function and
+closed over by it (its parameters then compile-time constants). Compile time is
+measured separately
 (``jax.jit(f).lower(...).compile()``); run times are medians over repeats.
 
 Prints one JSON object per line: the compile time, the timing of each
@@ -210,6 +212,16 @@ def main() -> None:
         emit({"name": "geometry_level_grad_back_to_back", "impl": "numpy (vectorised)", **head,
               **b2b_np_stats, "unit": "s"})  # fmt: skip
 
+        # the shape closed over by the jitted function (its parameters compile-time
+        # constants), the other way a user writes it
+        closed = jax.jit(lambda v, shape=shape: shape.level_and_grad(v)).lower(pts).compile()
+        run_closed = functools.partial(closed, pts)
+        jax.block_until_ready(run_closed())
+        closed_times, _, np_times_c, _ = timed_pair(run_closed, run_np, args.repeats)
+        closed_stats = stats(closed_times, n)
+        emit({"name": "geometry_level_grad", "impl": "jax.jit(shape closed over)", **head,
+              **closed_stats, "unit": "s"})  # fmt: skip
+
         floor = jax.jit(_floor_kernel).lower(pts).compile()
         jax.block_until_ready(floor(pts))
         floor_times, _, _, _ = timed_pair(functools.partial(floor, pts), lambda: 0, args.repeats)
@@ -228,6 +240,7 @@ def main() -> None:
                 ),
                 "ratio_of_paired_repeats_median": float(np.median(np_times / jax_times)),
                 "ratio_back_to_back": b2b_np_stats["median_s"] / b2b_jax_stats["median_s"],
+                "ratio_closed_over": float(np.median(np_times_c)) / closed_stats["median_s"],
                 "target_ratio": 20.0,
                 "max_rel_diff_level": float(
                     np.max(np.abs(np.asarray(lv) - ln) / np.maximum(ln, 1e-300))

@@ -119,5 +119,25 @@ def pointwise_in_blocks(
     return shaped if isinstance(one, tuple) else shaped[0]
 
 
+def opaque_if_blocked(v: Any, tree: Any, block: int | None = None) -> Any:
+    """``tree`` (the parameters a pointwise kernel closes over) behind an
+    ``optimization_barrier`` when :func:`pointwise_in_blocks` will evaluate the batch
+    ``v`` in blocks, else ``tree`` itself.
+
+    Why: parameters that are compile-time constants (a shape closed over by the
+    caller's ``jax.jit``, the natural way to write it) are folded into the block
+    loop, and XLA:CPU then compiled it into much slower code: level + gradient of
+    10^6 points 188 ms against 53 ms with the same shape passed as an argument
+    (BentCuboid; its level alone 127 against 19 ms; the Lp norm of a Cuboid 69
+    against 27 ms; 2026-12-25, this 2-core machine). Behind the barrier the loop is
+    compiled as for traced parameters (29 ms for that bent level;
+    ``benchmarks/geometry.py``, closed-over line: bent level + gradient 230-236 ->
+    54-58 ms). Values and derivatives are unchanged: the barrier is the identity.
+    """
+    block = POINT_BLOCK if block is None else int(block)
+    n = math.prod(jnp.shape(v)[:-1])
+    return jax.lax.optimization_barrier(tree) if n >= 2 * block else tree
+
+
 def _as_tuple(x: Any) -> tuple[Any, ...]:
     return x if isinstance(x, tuple) else (x,)

@@ -354,6 +354,44 @@ def test_large_batches_run_in_blocks_with_the_results_of_one_pass(shape, monkeyp
     np.testing.assert_allclose(np.asarray(lv[1]), np.asarray(ref[0]), rtol=1e-14)
 
 
+@pytest.mark.parametrize("shape", _BLOCKED_SHAPES, ids=lambda s: f"{type(s).__name__}")
+def test_a_shape_closed_over_by_jit_runs_the_blocks_of_a_traced_one(shape, monkeypatch):
+    """A shape that the caller's jit closes over (its parameters compile-time
+    constants) reaches the block loop behind an optimization_barrier, so the loop is
+    compiled as for a shape passed as an argument (folded constants made it 3-5x
+    slower: lpjax._batch.opaque_if_blocked); one-pass batches keep their constants.
+    The values equal those of the shape passed as an argument."""
+    import lpjax._batch as B
+
+    monkeypatch.setattr(B, "POINT_BLOCK", 64)
+    rng = np.random.default_rng(12)
+    big = jnp.asarray(rng.uniform(-1.6, 1.6, (3, 71, 3)) * HL)  # blocked: 213 >= 2 * 64
+    small = big[0, :100]  # one pass
+    for m in ("level", "grad", "level_and_grad", "hess"):
+        closed = lambda v, m=m: getattr(shape, m)(v)  # noqa: E731
+        assert "optimization_barrier" in str(jax.make_jaxpr(closed)(big)), m
+        assert "optimization_barrier" not in str(jax.make_jaxpr(closed)(small)), m
+    # the values and the derivatives in the points of the blocked programs (those in
+    # the shape parameters through the barrier: the test above); the bent Hessian is
+    # left out (its blocks take 5 s to compile, and it goes through the same helper)
+    methods = ("level_and_grad", "hess") if isinstance(shape, Cuboid) else ("level_and_grad",)
+
+    def closed_all(v):
+        return [getattr(shape, m)(v) for m in methods], jax.grad(
+            lambda w: jnp.sum(shape.level(w) ** 2)
+        )(v)
+
+    def passed_all(s, v):
+        return [getattr(s, m)(v) for m in methods], jax.grad(lambda w: jnp.sum(s.level(w) ** 2))(v)
+
+    got = jax.tree.leaves(jax.jit(closed_all)(big))
+    ref = jax.tree.leaves(jax.jit(passed_all)(shape, big))
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref, strict=True):
+        b = np.asarray(b)
+        assert np.max(np.abs(np.asarray(a) - b)) <= 1e-13 * np.max(np.abs(b))
+
+
 @pytest.mark.parametrize("shape", [Cuboid(HL, 200.0), BentCuboid(HL, 0.3927, 200.0)],
                          ids=["Cuboid", "BentCuboid"])  # fmt: skip
 def test_level_and_grad_of_a_million_points_needs_bounded_temporary_memory(shape):

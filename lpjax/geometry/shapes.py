@@ -21,7 +21,7 @@ import numpy as np
 
 from .. import _config  # noqa: F401  (x64)
 from .. import _validate as V
-from .._batch import pointwise_in_blocks
+from .._batch import opaque_if_blocked, pointwise_in_blocks
 from .._pytree import build, is_concrete, pytree_dataclass
 from . import bent as _bent
 from . import lp as _lp
@@ -136,7 +136,7 @@ class Cuboid(Shape):
         """``kernel(v, sigma, p)`` by :func:`pointwise_in_blocks` (``block_kernel``
         for the blocks of large batches)."""
         V.check_last_dim("v", v, 3)
-        sigma, p = self.half_lengths, self.p
+        sigma, p = opaque_if_blocked(v, (self.half_lengths, self.p))
         blocks = None if block_kernel is None else (lambda x: block_kernel(x, sigma, p))
         return pointwise_in_blocks(lambda x: kernel(x, sigma, p), v, block_kernel=blocks)
 
@@ -282,29 +282,32 @@ class BentCuboid(Shape):
     def level(self, v: Array) -> Array:
         """F(v), shape (...)."""
         V.check_last_dim("v", v, 3)
+        hl, kappa, p = opaque_if_blocked(v, (self.half_lengths, self.curvature, self.p))
 
         def kernel(x, norm=lp_norm):
-            return norm(_bent.unbend(x, self.curvature), self.half_lengths, self.p)
+            return norm(_bent.unbend(x, kappa), hl, p)
 
         return pointwise_in_blocks(kernel, v, block_kernel=partial(kernel, norm=_lp.norm_hoisted))
 
     def grad(self, v: Array) -> Array:
         """Analytic gradient dF/dv = J^T grad N (J = dB^{-1}/dv), shape (..., 3)."""
         V.check_last_dim("v", v, 3)
+        hl, kappa, p = opaque_if_blocked(v, (self.half_lengths, self.curvature, self.p))
 
         def kernel(x, grad=lp_norm_grad):
-            g = grad(_bent.unbend(x, self.curvature), self.half_lengths, self.p)
-            return _bent.unbend_jacobian_transpose_apply(x, self.curvature, g)
+            g = grad(_bent.unbend(x, kappa), hl, p)
+            return _bent.unbend_jacobian_transpose_apply(x, kappa, g)
 
         return pointwise_in_blocks(kernel, v, block_kernel=partial(kernel, grad=_lp.grad_hoisted))
 
     def level_and_grad(self, v: Array) -> tuple[Array, Array]:
         """(F(v), grad F(v)) in one pass over the points."""
         V.check_last_dim("v", v, 3)
+        hl, kappa, p = opaque_if_blocked(v, (self.half_lengths, self.curvature, self.p))
 
         def kernel(x, both=lp_norm_and_grad):
-            n, g = both(_bent.unbend(x, self.curvature), self.half_lengths, self.p)
-            return n, _bent.unbend_jacobian_transpose_apply(x, self.curvature, g)
+            n, g = both(_bent.unbend(x, kappa), hl, p)
+            return n, _bent.unbend_jacobian_transpose_apply(x, kappa, g)
 
         hoisted = partial(kernel, both=_lp.norm_and_grad_hoisted)
         return pointwise_in_blocks(kernel, v, block_kernel=hoisted)
@@ -312,9 +315,8 @@ class BentCuboid(Shape):
     def hess(self, v: Array) -> Array:
         """Analytic Hessian J^T H_N J + sum_k dN/du_k d^2 u_k/dv^2, (..., 3, 3)."""
         V.check_last_dim("v", v, 3)
-        return pointwise_in_blocks(
-            lambda x: _bent_hess(x, self.half_lengths, self.curvature, self.p), v
-        )
+        hl, kappa, p = opaque_if_blocked(v, (self.half_lengths, self.curvature, self.p))
+        return pointwise_in_blocks(lambda x: _bent_hess(x, hl, kappa, p), v)
 
     def bend(self, u: Array) -> Array:
         """Forward bend map B: unbent body coordinates (..., 3) -> robot frame."""
