@@ -446,6 +446,21 @@ def test_no_overflow_anywhere(p):
         np.testing.assert_allclose(f, ref, rtol=1e-13, atol=0)
 
 
+def test_infinite_coordinates_have_level_inf():
+    """The bend map's polar coordinates of a point with an infinite coordinate are
+    inf - inf (NaN): the level was NaN; the body is bounded, so it is inf. A NaN
+    coordinate still gives NaN. Small batches and the blocked path (> 2 blocks)."""
+    inf = np.inf
+    pts = np.array([[inf, 0, 0], [0, -inf, 0], [0, 0, inf], [-inf, inf, 1.0], [inf, np.nan, 0]])
+    big = np.tile(pts, (2 * 50_000 // len(pts) + 1, 1))
+    for k in (K_FIG, -K_FIG, 0.0):
+        body = BentCuboid(HL, k, 10.0)
+        for v in (pts, big):
+            for f in (body.level(v), body.level_and_grad(v)[0]):
+                f = np.asarray(f).reshape(-1, len(pts))
+                assert np.all(f[:, :4] == inf) and np.all(np.isnan(f[:, 4]))
+
+
 def test_centre_of_curvature_is_finite():
     """R_T = 0 (outside every valid body): guarded, finite values and derivatives."""
     body = BentCuboid(HL, K_FIG, 10.0)

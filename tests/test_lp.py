@@ -220,6 +220,68 @@ def test_hessian_tiny_norm_has_no_nan():
         np.testing.assert_allclose(h[finite], h1[finite], rtol=1e-12, atol=0)
 
 
+HUGE = [0.0, -1.0, 1e300, 5e307, -8e307]
+
+
+@pytest.mark.parametrize("p", [1.5, 4.0, 200.0, 1000.0])
+def test_points_beyond_2_to_the_1022(p):
+    """Regression: XLA:CPU divides a vector by m as a product with 1 / m, which is
+    subnormal (flushed to 0) for m > 2^1022 ~ 4.5e307: there every r_i was 0 and
+    N = 0, a point at 1e308 reported at the centre. Values and gradients equal the
+    60-digit reference; N overflows to inf only where the reference does."""
+    pts = np.array(list(itertools.product(HUGE, repeat=3)))
+    n = np.asarray(_norm(pts, SIGMA, p))
+    g = np.asarray(_grad(pts, SIGMA, p))
+    h = np.asarray(_hess(pts, SIGMA, p))
+    assert not np.any(np.isnan(h))
+    for x, ni, gi in zip(pts, n, g, strict=True):
+        rn, rg = ref_norm_grad(x, SIGMA, p)
+        if rn > np.finfo(np.float64).max:
+            assert ni == np.inf, x
+        else:
+            assert ni == pytest.approx(rn, rel=8 * EPS, abs=0.0), x
+        # At p = 1.5, r_i ~ 1e-300 gives r_i^(p-1) = exp(-345): the exp carries the
+        # log's absolute rounding (~1e-13), so the relative error floor is ~300 eps.
+        # A ratio r_i below the smallest normal number is flushed to 0 by XLA:CPU, so
+        # the gradient's absolute error is up to tiny^(p-1) (1.5e-154 at p = 1.5).
+        rtol = max(4 * p, 300.0) * EPS
+        atol = max(1e-280, 1.01 * np.finfo(np.float64).tiny ** (p - 1.0))
+        np.testing.assert_allclose(gi, rg, rtol=rtol, atol=atol, err_msg=str(x))
+
+
+@pytest.mark.parametrize("p", [1.0, 1.5, 2.0, 200.0, 1000.0])
+def test_infinite_coordinates(p):
+    """N = inf (it was inf / inf = NaN); the gradient is the limit along the one
+    infinite coordinate (sign / sigma there, and for p = 1 the constant sign(x) /
+    sigma), finite with several; the Hessian (~ 1 / N) is 0; NaN still propagates."""
+    inf = np.inf
+    one = np.array([[inf, 0.0, 0.0], [-inf, 3.0, 1.0], [2.0, -1e300, -inf]])
+    several = np.array([[inf, -inf, 0.0], [inf, inf, -inf]])
+    pts = np.concatenate([one, several])
+    n = np.asarray(_norm(pts, SIGMA, p))
+    g = np.asarray(_grad(pts, SIGMA, p))
+    h = np.asarray(_hess(pts, SIGMA, p))
+    assert np.all(n == inf)
+    assert np.all(np.isfinite(g)) and np.all(h == 0.0)
+    if p == 1.0:
+        expected = np.sign(one) / SIGMA
+    else:
+        expected = np.where(np.isinf(one), np.sign(one) / SIGMA, 0.0)
+    np.testing.assert_array_equal(g[: len(one)], expected)
+    nan = np.array([[inf, np.nan, 0.0]])
+    assert np.isnan(float(_norm(nan, SIGMA, p)[0]))
+    assert np.all(np.isnan(np.asarray(_grad(nan, SIGMA, p))))
+
+
+def test_p1_hessian_on_a_coordinate_plane_is_inf_not_nan():
+    """For p = 1 the factor (p - 1) = 0 met the unbounded t^(p-2) of a vanishing
+    coordinate: 0 * inf = NaN. Unbounded there, as for every p < 2; 0 elsewhere."""
+    for p in (1.0, 1.5):
+        h = np.asarray(_hess(np.array([1.0, -2.0, 0.0]), SIGMA, p))
+        assert h[2, 2] == np.inf and not np.any(np.isnan(h))
+    np.testing.assert_array_equal(_hess(np.array([1.0, -2.0, 0.5]), SIGMA, 1.0), np.zeros((3, 3)))
+
+
 def test_nan_input_propagates():
     """A NaN point must not be reported as the origin (level 0, 'inside')."""
     x = np.array([np.nan, 1.0, 0.0])

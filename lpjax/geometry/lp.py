@@ -199,6 +199,17 @@ def _by_exponent(kernel, p: Array, *args):
     )
 
 
+def _huge_scale(d: Array) -> Array:
+    """2^-64 where d > 2^1000, else 1: the exact factor that keeps 1 / d normal.
+
+    XLA:CPU divides a vector by d as a product with 1 / d, and 1 / d is subnormal,
+    flushed to 0, for d > 2^1022: at |x_i| / sigma_i ~ 1e308 every r_i = a_i / m
+    came out 0 and N(x) = 0, a point far outside reported at the centre. Dividing
+    a_i c by m c instead is exact (c a power of two) and 1 / (m c) is normal.
+    """
+    return jnp.where(d > 2.0**1000, 2.0**-64, 1.0)
+
+
 @functools.partial(jax.jit, static_argnames=("mode",))
 def _parts(x: Array, sigma: Array, p: Array, mode: str | None = None):
     """Shared intermediates of N and dN/dx, coordinates as a list of arrays."""
@@ -220,8 +231,12 @@ def _parts(x: Array, sigma: Array, p: Array, mode: str | None = None):
     # Double-where guard: at the origin use r_i = 1 (S = n), so no 0/0 or log 0 is
     # formed. m is held constant in the derivative: m S(a/m)^(1/p) equals N(a) for
     # every m > 0, so all derivatives are exact and we never differentiate max.
+    # An infinite coordinate has r_i = 1 (not inf / inf): N = m q = inf, the gradient
+    # its limit along the infinite coordinates (finite ones have r_i = 0).
     m_safe = jax.lax.stop_gradient(jnp.where(safe, m, 1.0))
-    r = [jnp.where(safe, ai / m_safe, 1.0) for ai in a]
+    c = _huge_scale(m_safe)
+    mc = m_safe * c
+    r = [jnp.where(safe & (ai != jnp.inf), (ai * c) / mc, 1.0) for ai in a]
     rp, rpm1 = _powers(tuple(r), p, mode)  # r_i^p, r_i^(p-1)
     big_s = rp[0]
     for rpi in rp[1:]:
@@ -304,7 +319,9 @@ def lp_norm(x: Array, sigma: Array, p: Array | float) -> Array:
         p: exponent >= 1, shape (...) (usually a scalar).
 
     Returns:
-        N(x), shape (...). Exactly 0 at the origin, with gradient 0 there.
+        N(x), shape (...). Exactly 0 at the origin, with gradient 0 there; inf
+        where a coordinate is infinite (the gradient there is its limit along the
+        infinite coordinates, the Hessian 0); NaN where a coordinate is NaN.
     """
     return _norm_kernel(x, sigma, p)
 
@@ -344,7 +361,8 @@ def lp_norm_hess(x: Array, sigma: Array, p: Array | float) -> Array:
     # (the plain difference loses every digit in the dominant coordinate).
     # t_i = 0 gives t_i^(p-2) = 0 (p > 2), 1 (p = 2) or inf (p < 2); t_j^p = r_j^p / S.
     w = [rpi / big_s for rpi in rp]
-    t = [jnp.abs(xi) / si / n_safe for xi, si in zip(xs, ss, strict=True)]
+    cn = _huge_scale(n_safe)
+    t = [(jnp.abs(xi) / si * cn) / (n_safe * cn) for xi, si in zip(xs, ss, strict=True)]
     k = len(xs)
     tpm2 = _pow(tuple(t), p - 2.0)
     diag = [tpm2[i] / ss[i] ** 2 * sum(w[j] for j in range(k) if j != i) for i in range(k)]
@@ -356,5 +374,8 @@ def lp_norm_hess(x: Array, sigma: Array, p: Array | float) -> Array:
     # Divide last: for tiny N (e.g. 1e-307) (p - 1) / N overflows, and inf times an
     # exact 0 of the bracket would give NaN where the true entry is finite (or 0).
     h = ((p - 1.0)[..., None, None] * bracket) / n_safe[..., None, None]
+    # p = 1 on a coordinate plane: unbounded like every p < 2 there, not 0 * inf = NaN.
+    h = jnp.where(bracket == jnp.inf, jnp.inf, h)
     fill = jnp.where(nan, jnp.nan, 0.0)[..., None, None]
-    return jnp.where(safe[..., None, None], h, fill)
+    # At infinity (N = inf) H = 0, the limit of H ~ 1 / N (the formula gives inf / inf).
+    return jnp.where((safe & (n != jnp.inf))[..., None, None], h, fill)

@@ -223,6 +223,18 @@ def _bent_hess(v, sigma, kappa, p):
     return jhj + jnp.einsum("...k,...kij->...ij", g, _bent.unbend_hessian(v, kappa))
 
 
+def _inf_at_infinity(x: Array, level: Array) -> Array:
+    """``level`` with inf where a coordinate of x is infinite and none is NaN.
+
+    The bend map's polar coordinates of such a point are inf - inf (NaN); the body is
+    bounded, so its level there is inf. (Gradient and Hessian there stay NaN: the limit
+    depends on how the point goes to infinity.)
+    """
+    a = jnp.abs(x)
+    far = jnp.maximum(jnp.maximum(a[..., 0], a[..., 1]), a[..., 2]) == jnp.inf  # NaN: False
+    return jnp.where(far, jnp.inf, level)
+
+
 @pytree_dataclass
 class BentCuboid(Shape):
     """Lp model of a cuboid bent with constant curvature in its x-y plane.
@@ -280,12 +292,12 @@ class BentCuboid(Shape):
     # real branch, not a per-point select), and the Lp norm is called once on the
     # whole batch.
     def level(self, v: Array) -> Array:
-        """F(v), shape (...)."""
+        """F(v), shape (...); inf where a coordinate of v is infinite (none NaN)."""
         V.check_last_dim("v", v, 3)
         hl, kappa, p = opaque_if_blocked(v, (self.half_lengths, self.curvature, self.p))
 
         def kernel(x, norm=lp_norm):
-            return norm(_bent.unbend(x, kappa), hl, p)
+            return _inf_at_infinity(x, norm(_bent.unbend(x, kappa), hl, p))
 
         return pointwise_in_blocks(kernel, v, block_kernel=partial(kernel, norm=_lp.norm_hoisted))
 
@@ -307,7 +319,7 @@ class BentCuboid(Shape):
 
         def kernel(x, both=lp_norm_and_grad):
             n, g = both(_bent.unbend(x, kappa), hl, p)
-            return n, _bent.unbend_jacobian_transpose_apply(x, kappa, g)
+            return _inf_at_infinity(x, n), _bent.unbend_jacobian_transpose_apply(x, kappa, g)
 
         hoisted = partial(kernel, both=_lp.norm_and_grad_hoisted)
         return pointwise_in_blocks(kernel, v, block_kernel=hoisted)
