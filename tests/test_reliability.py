@@ -392,3 +392,21 @@ def test_jitted_non_finite_entries_flag_only_their_pairs():
         np.where(~flagged)[0],
         what="finite pairs next to non-finite ones",
     )
+
+
+@pytest.mark.parametrize(
+    "robot", [Cuboid((2.0, 1.0, 1.0), 200.0), BentCuboid((2.0, 1.0, 1.0), 0.3, 10.0)]
+)
+def test_far_pairs_report_the_obstacle_norm_of_their_separation(robot):
+    """Regression: pairs ~1e308 apart reported value 0 ('touching'), most of them as
+    converged: the Lp kernels' 1 / m was a flushed subnormal beyond 2^1022, and a
+    bent iterate that overflowed got N_o(NaN) = 0. So far apart the body is below
+    the rounding of A v + b: the minimum is N_o(b) to rounding, whether or not the
+    Newton iteration could converge (``converged`` may be False there)."""
+    obstacle = Cuboid((10.0, 2.0, 5.0), 200.0)
+    op = Pose(jnp.zeros(3))
+    for d in (1e100, 1e300, 5e307, 1e308):
+        pos = jnp.array([[d, 0.0, 0.0], [d, d, 0.0], [0.0, 0.0, -d]])
+        c = lpjax.clearance(robot, Pose(pos), obstacle, op)
+        # N_o(b) exactly: one non-zero coordinate, or (d/2)(1 + 0.2^200)^(1/200)
+        np.testing.assert_allclose(c.value, [d / 10, d / 2, d / 5], rtol=1e-14, err_msg=str(d))

@@ -44,6 +44,7 @@ import numpy as np
 from .. import _config  # noqa: F401  (x64)
 from .. import _fastmath as _fm
 from ..geometry import bent as _bent
+from ..geometry.lp import _huge_scale
 from ..se3 import quat_to_matrix
 
 Array = jax.Array
@@ -89,7 +90,8 @@ def _logs(x: Array, sigma: Array, p: Array):
     safe = m > 0
     # m is held constant in derivatives: m * S(a/m)^(1/p) = N(a) for every m > 0.
     m_s = jax.lax.stop_gradient(jnp.where(safe, m, 1.0))
-    r = jnp.where(safe, a / m_s, 0.5)
+    c = _huge_scale(m_s)  # 1 / m is a flushed subnormal beyond 2^1022 (see there)
+    r = jnp.where(safe, (a * c) / (m_s * c), 0.5)
     la = _fm.log(jnp.maximum(r, _FLOOR))
     ls = _fm.log(jnp.sum(jnp.exp(p * la)))
     return a, m_s, safe, la, ls

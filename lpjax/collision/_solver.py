@@ -885,7 +885,10 @@ def _surface_value(u, a, b, s_r, kappa_r, s_o, p_r, p_o, bent):
 def _result(x, u, rn, cnt, a, b, s_r, kappa_r, s_o, p_r, p_o, bent):
     val, u_s, v_s = _surface_value(u, a, b, s_r, kappa_r, s_o, p_r, p_o, bent)
     conv = (rn < 1e-8) & jnp.all(jnp.isfinite(x))
-    val = jnp.where(jnp.isfinite(val), val, jnp.inf)
+    # A non-finite point (an iterate that overflowed, e.g. a bent pair ~1e308 apart)
+    # has no value: N_o's guards would make it 0 ('touching'). inf instead, so the
+    # robot-centre guard of the caller reports N_o(b), an achieved value.
+    val = jnp.where(jnp.isfinite(val) & jnp.all(jnp.isfinite(v_s)), val, jnp.inf)
     return dict(value=val, u=u_s, v=v_s, rnorm=rn, converged=conv, count=cnt)
 
 
