@@ -410,3 +410,31 @@ def test_far_pairs_report_the_obstacle_norm_of_their_separation(robot):
         c = lpjax.clearance(robot, Pose(pos), obstacle, op)
         # N_o(b) exactly: one non-zero coordinate, or (d/2)(1 + 0.2^200)^(1/200)
         np.testing.assert_allclose(c.value, [d / 10, d / 2, d / 5], rtol=1e-14, err_msg=str(d))
+
+
+@pytest.mark.parametrize(
+    "robot", [Cuboid((2.0, 1.0, 1.0), 200.0), BentCuboid((2.0, 1.0, 1.0), 0.3, 10.0)]
+)
+def test_far_pairs_converge_to_the_rounding_of_their_separation(robot):
+    """Pairs 1e8 - 1e14 apart (random directions and orientations): the frame
+    residual A v + b - t w cannot fall below ~eps |b|, so an absolute 1e-8 test
+    called 6 % of them unconverged at 1e8 and ~all beyond 1e10. With the tolerance
+    max(1e-8, 64 eps |b|) every pair that converges 1e4 apart converges there too
+    (a pair on a flat p = 200 face may not at any distance), and the values are
+    N_o(b) up to the robot's extent: |N_o(b + A v) - N_o(b)| <= |v| / sigma_min(o)
+    <= 3 / 2, and N_o(b) >= d / 10."""
+    rng = np.random.default_rng(8)
+    q = rng.normal(size=(64, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    dirs = rng.normal(size=(64, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    obstacle = Cuboid((10.0, 2.0, 5.0), 200.0)
+    op = Pose(jnp.zeros(3))
+    near = np.asarray(lpjax.clearance(robot, Pose(dirs * 1e4, q), obstacle, op).converged)
+    assert near.mean() > 0.9
+    for d in (1e8, 1e11, 1e14):
+        c = lpjax.clearance(robot, Pose(dirs * d, q), obstacle, op)
+        lost = near & ~np.asarray(c.converged)
+        assert not lost.any(), (d, np.where(lost)[0])
+        n_b = np.asarray(lpjax.geometry.lp_norm(dirs * d, obstacle.half_lengths, 200.0))
+        np.testing.assert_allclose(c.value, n_b, rtol=1.5 * 10 / d, atol=0)

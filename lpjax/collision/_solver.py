@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import _config  # noqa: F401  (x64)
 from .. import _fastmath as _fm
@@ -772,6 +773,17 @@ def _bent_seeds(
     return x0s, consts
 
 
+def _converged(rn, x, b):
+    """The residual ``rn`` at the iterate ``x`` counts as converged: below 1e-8, or
+    below the rounding of the frame equation A v + b - t w (64 eps |b|, larger only
+    for pairs more than ~7e5 apart, where 1e-8 is below what float64 can resolve)."""
+    tol = jnp.maximum(1e-8, _B_ROUNDING * jnp.max(jnp.abs(b)))
+    return (rn < tol) & jnp.all(jnp.isfinite(x), axis=-1)
+
+
+_B_ROUNDING = 64.0 * float(np.finfo(np.float64).eps)
+
+
 def _bent_pick(xs, rns, cnts, a, b, s_r, p_r, kappa_r, s_o, p_o, consts):
     """The result of one bent pair from its starts' final iterates ``xs`` (S, 8),
     residuals and counts: the lowest surface value wins, converged or not (a
@@ -779,7 +791,7 @@ def _bent_pick(xs, rns, cnts, a, b, s_r, p_r, kappa_r, s_o, p_o, consts):
     sr_, ar, _, _, _ = curve(xs[:, :3], p_r, consts[0], consts[1])
     us = s_r[None, :] * sr_ * ar
     vals = jax.vmap(lambda q: _surface_value(q, a, b, s_r, kappa_r, s_o, p_r, p_o, True)[0])(us)
-    oks = (rns < 1e-8) & jnp.all(jnp.isfinite(xs), axis=-1)
+    oks = _converged(rns, xs, b)
     vals = jnp.where(jnp.isfinite(vals), vals, jnp.inf)
     j = jnp.argmin(jnp.where(oks, vals, vals + 1e-9))
     return _result(xs[j], us[j], rns[j], cnts[j], a, b, s_r, kappa_r, s_o, p_r, p_o, True)
@@ -884,7 +896,7 @@ def _surface_value(u, a, b, s_r, kappa_r, s_o, p_r, p_o, bent):
 
 def _result(x, u, rn, cnt, a, b, s_r, kappa_r, s_o, p_r, p_o, bent):
     val, u_s, v_s = _surface_value(u, a, b, s_r, kappa_r, s_o, p_r, p_o, bent)
-    conv = (rn < 1e-8) & jnp.all(jnp.isfinite(x))
+    conv = _converged(rn, x, b)
     # A non-finite point (an iterate that overflowed, e.g. a bent pair ~1e308 apart)
     # has no value: N_o's guards would make it 0 ('touching'). inf instead, so the
     # robot-centre guard of the caller reports N_o(b), an achieved value.

@@ -179,12 +179,12 @@ class Clearance:
             surface minimum (the sign condition), 0 in the containment cases.
         converged: the Newton residual fell below tolerance (or the obstacle
             centre is inside the robot), (...) bool; False for non-finite input.
-            Usually False, too, for pairs more than ~1e8 body sizes apart: the
-            residual test is absolute, and the rounding of their separation
-            exceeds it. ``value`` is still an achieved value there, and accurate
-            (2026-12-25, 1e8 to 1e12 apart: at most 1e-10 relative below the
-            minimum of dense surface samples; ~1e308 apart: the obstacle's body
-            function of the separation, to rounding).
+            The residual must fall below max(1e-8, 64 eps |b|), b the separation
+            in the obstacle frame (the frame equation cannot resolve less), so
+            pairs up to ~1e14 apart converge as near ones do. At extreme
+            separations (1e100 and beyond) it is often False again, with
+            ``value`` still accurate: an achieved value, the obstacle's body
+            function of the separation to rounding.
         iterations: Newton iterations until the residual fell below tolerance,
             (...) int32, of the start that gave the result (each start stops
             there).
