@@ -78,7 +78,7 @@ from . import _kernels as K
 Array = jax.Array
 
 CLIP = 0.5  # maximal Newton step per chart coordinate (the hockey stick has unit speed)
-TOL = 1e-10  # residual norm counted as converged (residuals are O(1)-scaled)
+TOL = 1e-10  # residual norm at which Newton stops (the converged flag: _converged)
 T_MIN = 1e-3  # floor of the seeds' contact level
 #: Regular tiles (:func:`solve_tile`): Newton evaluations every pair gets before the
 #: tile is compacted, and the slots of one compacted group.
