@@ -773,15 +773,15 @@ def _bent_seeds(
     return x0s, consts
 
 
+_B_ROUNDING = 64.0 * float(np.finfo(np.float64).eps)  # see _converged
+
+
 def _converged(rn, x, b):
     """The residual ``rn`` at the iterate ``x`` counts as converged: below 1e-8, or
     below the rounding of the frame equation A v + b - t w (64 eps |b|, larger only
     for pairs more than ~7e5 apart, where 1e-8 is below what float64 can resolve)."""
     tol = jnp.maximum(1e-8, _B_ROUNDING * jnp.max(jnp.abs(b)))
     return (rn < tol) & jnp.all(jnp.isfinite(x), axis=-1)
-
-
-_B_ROUNDING = 64.0 * float(np.finfo(np.float64).eps)
 
 
 def _bent_pick(xs, rns, cnts, a, b, s_r, p_r, kappa_r, s_o, p_o, consts):
