@@ -438,3 +438,33 @@ def test_far_pairs_converge_to_the_rounding_of_their_separation(robot):
         assert not lost.any(), (d, np.where(lost)[0])
         n_b = np.asarray(lpjax.geometry.lp_norm(dirs * d, obstacle.half_lengths, 200.0))
         np.testing.assert_allclose(c.value, n_b, rtol=1.5 * 10 / d, atol=0)
+
+
+@pytest.mark.parametrize(("p_robot", "p_obstacle"), [(200.0, 2.0), (2.0, 200.0), (4.0, 200.0)])
+def test_unequal_exponents_converge_by_default(p_robot, p_obstacle):
+    """Regression: with unequal exponents (a p = 200 robot against a sphere or
+    ellipsoid, an ellipsoid against a p = 200 box) 0.2-0.3 % of random regular pairs
+    need 11-15 Newton iterations, and the old default of 10 left them unconverged
+    (23-26 of these 8000). Their values were up to 10 % above the minimum. The
+    default count now converges all but a few; those that do converge are checked
+    against the surface minimum sampled on a grid (an upper bound of the minimum,
+    tight to the grid's resolution)."""
+    rng = np.random.default_rng(7)
+    n = 8000
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    pose = Pose(jnp.asarray(rng.normal(size=(n, 3)) * 3.0), jnp.asarray(q))
+    robot = Cuboid((2.0, 1.0, 0.5), p_robot)
+    obstacle = Cuboid((3.0, 1.5, 1.0), p_obstacle)
+    op = Pose(jnp.zeros(3))
+    c = lpjax.clearance(robot, pose, obstacle, op)
+    conv = np.asarray(c.converged)
+    assert (~conv).sum() <= 4, np.flatnonzero(~conv)
+    # a subsample against the sampled surface: the solver's value is never above it
+    pts = robot.surface_points(40)
+    idx = rng.choice(np.flatnonzero(conv), 64, replace=False)
+    sampled = jax.vmap(lambda p, q: jnp.min(obstacle.level(Pose(p, q).apply(pts))))(
+        pose.position[idx], pose.quaternion[idx]
+    )
+    value = np.asarray(c.value)[idx]
+    assert np.all(value <= np.asarray(sampled) * (1 + 1e-9)), np.max(value - sampled)

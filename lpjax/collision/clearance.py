@@ -159,7 +159,19 @@ DEFAULT_CHUNK_SIZE = 1024
 #: (lpjax.collision._solver.solve_tile); a bent tile's 64 x 22 starts are swept in
 #: groups of 128 (lpjax.collision._solver.solve_tile_bent).
 TILE = {"regular": 256, "bent": 64}
-DEFAULT_ITERATIONS = {"regular": 10, "bent": 20}
+#: Newton iterations at most per pair (regular) / start (bent). A pair (a start)
+#: stops once its residual reaches TOL, so the cap only matters for pairs that need
+#: more, mostly pairs of unequal exponents: against a sphere or an ellipsoid, 0.3 %
+#: of random pairs of a p = 200 robot took 11-15 iterations. A pair whose residual
+#: reaches TOL within a cap takes the same steps under a higher one (same results;
+#: of the 1e5 poses of benchmarks/clearance.py, p = 200, one pair took an 11th
+#: step). Converged fraction of benchmarks/fuzz.py's regular families (2e5 pairs
+#: each: exponents 2-1000, aspect ratios to 1:1000, distances 1e-9-1e6; Cuboid /
+#: Ellipsoid / Sphere obstacles), by cap: 10: 98.76 / 96.32 / 92.14 %; 16: 99.44 /
+#: 98.36 / 96.61 %; 24: 99.57 / 98.70 / 97.33 %; 40: 99.59 / 98.78 / 97.54 %, at
+#: twice the time of 24 for the last two (2026-12-25,
+#: benchmarks/results/fuzz-regular-iterations-2026-12-25.jsonl).
+DEFAULT_ITERATIONS = {"regular": 24, "bent": 20}
 # The evaluation trace as the current one (``jax.core.eval_context``, exported by jax
 # 0.10; without it an eager gradient compiles the eager program twice, same results).
 _EVAL_CONTEXT = getattr(jax.core, "eval_context", contextlib.nullcontext)
@@ -785,9 +797,10 @@ def clearance(
             intermediates are bounded by the tile (:data:`TILE`), an eager call's
             inputs and outputs by one chunk per lane (about 240 bytes a pair, padding
             included: a chunk far above the batch only wastes that memory).
-        iterations: Newton iterations, at most (regular robots stop once
-            converged; default 10) or exactly (bent robots; default 20). A traced
-            count: every value runs the same compiled program.
+        iterations: Newton iterations at most, per pair (regular robots; default
+            24) or per start (bent robots; default 20); a pair or start stops once
+            converged (:data:`DEFAULT_ITERATIONS`). A traced count: every value
+            runs the same compiled program.
         pieces: bent robots only: straight boxes used for seeding (default 8).
         starts: bent robots only: box-dual seeds solved per pair (default 10;
             8 grid seeds, 3 seeds at the best grid points refined on their
