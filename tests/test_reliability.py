@@ -445,8 +445,9 @@ def test_unequal_exponents_converge_by_default(p_robot, p_obstacle):
     """Regression: with unequal exponents (a p = 200 robot against a sphere or
     ellipsoid, an ellipsoid against a p = 200 box) 0.2-0.3 % of random regular pairs
     need 11-15 Newton iterations, and the old default of 10 left them unconverged
-    (23-26 of these 8000). Their values were up to 10 % above the minimum. The
-    default count now converges all but a few; those that do converge are checked
+    (23-26 of these 8000), with values above the minimum (robot p = 1000 against
+    p = 7.3: by 9.6 % and 79 % in two probes). The default count now converges all
+    but a few; those that do converge are checked
     against the surface minimum sampled on a grid (an upper bound of the minimum,
     tight to the grid's resolution)."""
     rng = np.random.default_rng(7)
