@@ -52,6 +52,13 @@ SEED = 20260613
 SMALL_CHUNK = 64
 
 
+def _unit_rows(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
+    """n Gaussian rows of length k scaled to unit norm: uniformly random unit
+    quaternions (k = 4) or directions (k = 3)."""
+    x = rng.normal(size=(n, k))
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
 def _concat(samples: list[dict]) -> dict:
     out = {"robot_kind": samples[0]["robot_kind"]}
     for key in samples[0]:
@@ -371,8 +378,7 @@ def _jitted_batch(pos, quat, obstacle_p):
 def test_jitted_non_finite_entries_flag_only_their_pairs():
     rng = np.random.default_rng(3)
     pos = rng.uniform(-3.0, 3.0, size=(40, 3))
-    q = rng.normal(size=(40, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q = _unit_rows(rng, 40, 4)
     p_o = np.full(40, 6.0)
     ref = _jitted_batch(pos, q, p_o)
     assert np.isfinite(np.asarray(ref.value)).all()
@@ -424,10 +430,8 @@ def test_far_pairs_converge_to_the_rounding_of_their_separation(robot):
     N_o(b) up to the robot's extent: |N_o(b + A v) - N_o(b)| <= |v| / sigma_min(o)
     <= 3 / 2, and N_o(b) >= d / 10."""
     rng = np.random.default_rng(8)
-    q = rng.normal(size=(64, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    dirs = rng.normal(size=(64, 3))
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    q = _unit_rows(rng, 64, 4)
+    dirs = _unit_rows(rng, 64, 3)
     obstacle = Cuboid((10.0, 2.0, 5.0), 200.0)
     op = Pose(jnp.zeros(3))
     near = np.asarray(lpjax.clearance(robot, Pose(dirs * 1e4, q), obstacle, op).converged)
@@ -447,13 +451,12 @@ def test_unequal_exponents_converge_by_default(p_robot, p_obstacle):
     need 11-15 Newton iterations, and the old default of 10 left them unconverged
     (23-26 of these 8000), with values above the minimum (robot p = 1000 against
     p = 7.3: by 9.6 % and 79 % in two probes). The default count now converges all
-    but a few; those that do converge are checked
-    against the surface minimum sampled on a grid (an upper bound of the minimum,
-    tight to the grid's resolution)."""
+    but a few; those that do converge are checked against the surface minimum
+    sampled on a grid (an upper bound of the minimum, tight to the grid's
+    resolution)."""
     rng = np.random.default_rng(7)
     n = 8000
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q = _unit_rows(rng, n, 4)
     pose = Pose(jnp.asarray(rng.normal(size=(n, 3)) * 3.0), jnp.asarray(q))
     robot = Cuboid((2.0, 1.0, 0.5), p_robot)
     obstacle = Cuboid((3.0, 1.5, 1.0), p_obstacle)
